@@ -1,0 +1,8 @@
+//! nesypr: an embedded runtime for LM-based robot planning (NeSyPr).
+//!
+//! Data flows one way through the modules:
+//! PDDL (`pddl`) → grounded task → prompt → model (`model`) → decoder → plan →
+//! feedback → banks. Each module owns one step; `main.rs` only wires them to the CLI.
+
+pub mod assets;
+pub mod model;
