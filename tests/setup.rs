@@ -34,10 +34,10 @@ fn check_accepts_fetched_assets_and_spots_corruption() {
     for group in ["pddlgym", "virtualhome", "alfworld"] {
         copy_tree(&assets.join(group), &dir.path().join(group));
     }
-    // Share the large model instead of copying it: --check only reads it.
+    // Link the large model instead of copying it: --check only reads it.
     std::fs::create_dir_all(dir.path().join("smollm2")).unwrap();
     for f in ["SmolLM2-135M-Instruct.Q4_1.gguf", ".stamp.json"] {
-        std::fs::hard_link(assets.join("smollm2").join(f), dir.path().join("smollm2").join(f))
+        std::os::unix::fs::symlink(assets.join("smollm2").join(f), dir.path().join("smollm2").join(f))
             .unwrap();
     }
     assert!(setup_check(dir.path()).status.success());
