@@ -8,7 +8,10 @@ use clap::{Parser, Subcommand};
 use nesypr::model::gguf::{GgufFile, Summary};
 
 #[derive(Parser)]
-#[command(version, about = "NeSyPr runtime: whole robot plans in one LM inference")]
+#[command(
+    version,
+    about = "NeSyPr runtime: whole robot plans in one LM inference"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
