@@ -5,4 +5,5 @@
 //! feedback → banks. Each module owns one step; `main.rs` only wires them to the CLI.
 
 pub mod assets;
+pub mod bank;
 pub mod model;
