@@ -54,8 +54,9 @@ fn filled(shape: Shape, fill: usize) -> Banks {
     banks
 }
 
-/// Median and 99th percentile of `f`'s time over repeated calls filling about `budget`.
-fn time(budget: Duration, mut f: impl FnMut()) -> (Duration, Duration, usize) {
+/// Minimum, median and 99th percentile of `f`'s time over repeated calls filling about
+/// `budget`. On a shared machine the minimum is the closest to the uncontended cost.
+fn time(budget: Duration, mut f: impl FnMut()) -> (Duration, Duration, Duration, usize) {
     let mut samples = Vec::with_capacity(1 << 16);
     let start = Instant::now();
     while start.elapsed() < budget || samples.len() < 20 {
@@ -65,7 +66,12 @@ fn time(budget: Duration, mut f: impl FnMut()) -> (Duration, Duration, usize) {
     }
     samples.sort();
     let n = samples.len();
-    (samples[n / 2], samples[(n * 99 / 100).min(n - 1)], n)
+    (
+        samples[0],
+        samples[n / 2],
+        samples[(n * 99 / 100).min(n - 1)],
+        n,
+    )
 }
 
 fn us(d: Duration) -> String {
@@ -77,15 +83,17 @@ fn main() {
     println!(
         "## Reconstruction of R+ and R- (K=256, d=32, q=18, S=8; both banks of every layer full)\n"
     );
-    println!("| L_mem | entries per bank | entries scanned | median µs | p99 µs | calls |");
-    println!("| --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| L_mem | entries per bank | entries scanned | min µs | median µs | p99 µs | calls |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
     for layers in [2, 4] {
         for capacity in [16, 64, 256, 1024, 4096] {
             let shape = shape(layers, capacity);
             let mut banks = filled(shape, capacity);
             let r = procedure(&shape, 999_999);
             let mut out = Reconstruction::new(&shape);
-            let (median, p99, n) = time(budget, || {
+            let (min, median, p99, n) = time(budget, || {
                 banks
                     .reconstruct(black_box(&r), &mut out)
                     .expect("reconstruct");
@@ -93,7 +101,8 @@ fn main() {
             });
             let scanned = layers * 2 * banks.len(0, Polarity::Plus);
             println!(
-                "| {layers} | {capacity} | {scanned} | {} | {} | {n} |",
+                "| {layers} | {capacity} | {scanned} | {} | {} | {} | {n} |",
+                us(min),
                 us(median),
                 us(p99)
             );
@@ -103,13 +112,13 @@ fn main() {
     println!(
         "\n## One feedback event (L_mem=4, S=8: 32 composite procedures; banks full at 4096)\n"
     );
-    println!("| where | median µs | p99 µs | calls |");
-    println!("| --- | --- | --- | --- |");
+    println!("| where | min µs | median µs | p99 µs | calls |");
+    println!("| --- | --- | --- | --- | --- |");
     let shape = shape(4, 4096);
     let mut banks = filled(shape, 4096);
     let mut out = Reconstruction::new(&shape);
     let mut seed = 10_000_000u64;
-    let (median, p99, n) = time(budget, || {
+    let (min, median, p99, n) = time(budget, || {
         seed += 1;
         banks
             .reconstruct(&procedure(&shape, seed), &mut out)
@@ -117,7 +126,8 @@ fn main() {
         banks.feedback(Outcome::Success, &out).expect("feedback");
     });
     println!(
-        "| in memory (reconstruct + feedback) | {} | {} | {n} |",
+        "| in memory (reconstruct + feedback) | {} | {} | {} | {n} |",
+        us(min),
         us(median),
         us(p99)
     );
@@ -128,7 +138,7 @@ fn main() {
     let _ = std::fs::remove_file(&path);
     let mut banks =
         Banks::open(&path, &[1; 32], shape, gram(&shape), DEFAULT_THRESHOLD).expect("bank file");
-    let (median, p99, n) = time(budget, || {
+    let (min, median, p99, n) = time(budget, || {
         seed += 1;
         banks
             .reconstruct(&procedure(&shape, seed), &mut out)
@@ -136,8 +146,9 @@ fn main() {
         banks.feedback(Outcome::Success, &out).expect("feedback");
     });
     println!(
-        "| bank file on {} (reconstruct + feedback, msync) | {} | {} | {n} |",
+        "| bank file on {} (reconstruct + feedback, msync) | {} | {} | {} | {n} |",
         dir.display(),
+        us(min),
         us(median),
         us(p99)
     );

@@ -71,6 +71,14 @@ impl Gram {
         if sq > 0.0 { 1.0 / sq.sqrt() } else { 0.0 }
     }
 
+    /// Dot product of two tuples of the same length.
+    pub fn dot(&self, a: &[u8], b: &[u8]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(&x, &y)| self.row(x)[y as usize])
+            .sum()
+    }
+
     /// Cosine similarity of two tuples of the same length, from the table alone.
     pub fn cosine(&self, a: &[u8], b: &[u8]) -> f32 {
         let dot: f32 = a

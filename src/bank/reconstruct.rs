@@ -12,8 +12,9 @@
 use super::gram::Gram;
 use super::ring::Ring;
 use super::{Polarity, Shape};
+use wide::f32x8;
 
-/// Lanes scored together; a multiple of the f32 SIMD width of AVX2 and of two NEON registers.
+/// Query slots scored together: one f32x8 (an AVX register, two SSE or NEON registers).
 const LANES: usize = 8;
 
 /// The bank entry a composite procedure was replaced by.
@@ -92,20 +93,21 @@ impl Reconstruction {
 /// The scan's buffers, sized once for a shape.
 #[derive(Debug, Clone)]
 pub(crate) struct Scratch {
-    lanes: usize,
-    /// q × K × lanes: table[r][k][i] = G[a_ir][k].
-    table: Box<[f32]>,
-    /// 1/|c_i| per lane (0 for padding lanes, which therefore never match).
-    query_inverse_norms: Box<[f32]>,
+    /// Blocks of 8 query slots: ceil(S / 8).
+    blocks: usize,
+    /// q × K × blocks: table[(r·K + k)·blocks + i/8][i%8] = G[a_ir][k].
+    table: Box<[f32x8]>,
+    /// 1/|c_i| per query slot, in blocks (0 for padding lanes, which therefore never match).
+    query_inverse_norms: Box<[f32x8]>,
 }
 
 impl Scratch {
     pub(crate) fn new(shape: &Shape) -> Self {
-        let lanes = shape.slots.div_ceil(LANES) * LANES;
+        let blocks = shape.slots.div_ceil(LANES);
         Self {
-            lanes,
-            table: vec![0.0; shape.chunks * shape.units * lanes].into_boxed_slice(),
-            query_inverse_norms: vec![0.0; lanes].into_boxed_slice(),
+            blocks,
+            table: vec![f32x8::ZERO; shape.chunks * shape.units * blocks].into_boxed_slice(),
+            query_inverse_norms: vec![f32x8::ZERO; blocks].into_boxed_slice(),
         }
     }
 }
@@ -126,10 +128,16 @@ pub(crate) fn reconstruct_layer(
     out.plus[span.clone()].copy_from_slice(queries);
     out.minus[span.clone()].copy_from_slice(queries);
     out.matches[layer * 2 * slots..(layer + 1) * 2 * slots].fill(None);
-    if banks.iter().all(|b| b.len() == 0) {
+    let entries: usize = banks.iter().map(|b| b.len()).sum();
+    if entries == 0 {
         return;
     }
-    fill_table(gram, queries, chunks, scratch);
+    // The table costs q·K·S writes; scoring without it costs q·S look-ups per entry, so it
+    // pays off from about K entries (bench/results/bank.md).
+    let tabled = entries >= gram.units();
+    if tabled {
+        fill_table(gram, queries, chunks, scratch);
+    }
     for (polarity, bank) in banks.iter().enumerate() {
         let matches = &mut out.matches[(layer * 2 + polarity) * slots..][..slots];
         let procedure = if polarity == 0 {
@@ -137,10 +145,14 @@ pub(crate) fn reconstruct_layer(
         } else {
             &mut out.minus[span.clone()]
         };
-        for lane0 in (0..slots).step_by(LANES) {
-            let best = scan(bank, threshold, gram.units(), chunks, lane0, scratch);
+        for block in 0..scratch.blocks {
+            let best = if tabled {
+                scan_table(bank, threshold, gram.units(), chunks, block, scratch)
+            } else {
+                scan_direct(gram, bank, threshold, queries, chunks, block)
+            };
             for (j, m) in best.into_iter().enumerate() {
-                let slot = lane0 + j;
+                let slot = block * LANES + j;
                 if slot >= slots {
                     break;
                 }
@@ -155,92 +167,133 @@ pub(crate) fn reconstruct_layer(
 }
 
 fn fill_table(gram: &Gram, queries: &[u8], chunks: usize, scratch: &mut Scratch) {
-    // Lanes past S are never written: they stay 0 from `Scratch::new`, so they never match.
-    let (units, lanes) = (gram.units(), scratch.lanes);
+    let (units, blocks) = (gram.units(), scratch.blocks);
     for (i, query) in queries.chunks_exact(chunks).enumerate() {
-        scratch.query_inverse_norms[i] = gram.inverse_norm(query);
-        for (r, &a) in query.iter().enumerate() {
-            let block = &mut scratch.table[r * units * lanes..][..units * lanes];
-            for (k, &g) in gram.row(a).iter().enumerate() {
-                block[k * lanes + i] = g;
+        scratch.query_inverse_norms[i / LANES].as_mut_array()[i % LANES] = gram.inverse_norm(query);
+    }
+    for block in 0..blocks {
+        let lanes = &queries[block * LANES * chunks..];
+        let lanes = &lanes[..lanes.len().min(LANES * chunks)];
+        for r in 0..chunks {
+            // The units of this chunk in the block's queries; padding lanes read unit 0 of
+            // G but are multiplied by their 1/|c_i| = 0, so they never match.
+            let mut units_r = [0u8; LANES];
+            for (j, query) in lanes.chunks_exact(chunks).enumerate() {
+                units_r[j] = query[r];
+            }
+            // G is symmetric: G[a_jr][k] = G[k][a_jr], eight reads from row k per block.
+            for k in 0..units {
+                let row = gram.row(k as u8);
+                scratch.table[(r * units + k) * blocks + block] =
+                    f32x8::new(units_r.map(|a| row[a as usize]));
             }
         }
     }
 }
 
-/// The best entry at or above the threshold for query lanes lane0..lane0+8; ties go to the
-/// lowest slot.
-fn scan(
+/// The best entry at or above the threshold for the query slots of block `block`, from the
+/// table; ties go to the lowest bank slot.
+fn scan_table(
     bank: &Ring,
     threshold: f32,
     units: usize,
     chunks: usize,
-    lane0: usize,
+    block: usize,
     scratch: &Scratch,
 ) -> [Option<Match>; LANES] {
-    let lanes = scratch.lanes;
+    let blocks = scratch.blocks;
     let table = &scratch.table[..];
-    let query_inv: [f32; LANES] = lane_block(&scratch.query_inverse_norms, lane0);
-    let mut best = [f32::NEG_INFINITY; LANES];
-    let mut arg = [u32::MAX; LANES];
+    let query_inv = scratch.query_inverse_norms[block];
+    let mut best = Best::new(threshold);
     let entries = bank.codes().chunks_exact(chunks);
     for (slot, (entry, &entry_inv)) in entries.zip(bank.inverse_norms()).enumerate() {
         // Two accumulators (even and odd chunks) halve the add latency chain.
-        let mut even = [0f32; LANES];
-        let mut odd = [0f32; LANES];
+        let (mut even, mut odd) = (f32x8::ZERO, f32x8::ZERO);
         let mut pairs = entry.chunks_exact(2);
-        let mut r = 0;
+        let mut at = block;
         for pair in &mut pairs {
-            add(
-                &mut even,
-                table,
-                (r * units + pair[0] as usize) * lanes + lane0,
-            );
-            add(
-                &mut odd,
-                table,
-                ((r + 1) * units + pair[1] as usize) * lanes + lane0,
-            );
-            r += 2;
+            even += table[at + pair[0] as usize * blocks];
+            odd += table[at + (units + pair[1] as usize) * blocks];
+            at += 2 * units * blocks;
         }
         if let [last] = pairs.remainder() {
-            add(
-                &mut even,
-                table,
-                (r * units + *last as usize) * lanes + lane0,
-            );
+            even += table[at + *last as usize * blocks];
         }
+        best.offer(slot, (even + odd) * query_inv * f32x8::splat(entry_inv));
+    }
+    best.matches()
+}
+
+/// `scan_table` without the table, for banks too small to pay for building it.
+fn scan_direct(
+    gram: &Gram,
+    bank: &Ring,
+    threshold: f32,
+    queries: &[u8],
+    chunks: usize,
+    block: usize,
+) -> [Option<Match>; LANES] {
+    let mut query_inv = [0f32; LANES];
+    let lanes = &queries[(block * LANES * chunks).min(queries.len())..];
+    for (j, query) in lanes.chunks_exact(chunks).take(LANES).enumerate() {
+        query_inv[j] = gram.inverse_norm(query);
+    }
+    let mut best = Best::new(threshold);
+    let entries = bank.codes().chunks_exact(chunks);
+    for (slot, (entry, &entry_inv)) in entries.zip(bank.inverse_norms()).enumerate() {
+        let mut cosine = [0f32; LANES];
+        for (j, query) in lanes.chunks_exact(chunks).take(LANES).enumerate() {
+            cosine[j] = gram.dot(query, entry) * query_inv[j] * entry_inv;
+        }
+        best.offer(slot, f32x8::new(cosine));
+    }
+    best.matches()
+}
+
+/// The running best entry per query lane among those at or above the threshold.
+struct Best {
+    cosine: [f32; LANES],
+    /// Per lane, what an entry must reach to be considered: υ, then the best so far.
+    bar: f32x8,
+    entry: [u32; LANES],
+}
+
+impl Best {
+    fn new(threshold: f32) -> Self {
+        Self {
+            cosine: [f32::NEG_INFINITY; LANES],
+            bar: f32x8::splat(threshold),
+            entry: [u32::MAX; LANES],
+        }
+    }
+
+    #[inline(always)]
+    fn offer(&mut self, slot: usize, cosine: f32x8) {
+        // One vector compare per entry; lanes are looked at only when one improves.
+        if !cosine.simd_ge(self.bar).any() {
+            return;
+        }
+        let c = cosine.to_array();
+        let bar = self.bar.as_mut_array();
         for j in 0..LANES {
-            let cosine = (even[j] + odd[j]) * query_inv[j] * entry_inv;
-            if cosine >= threshold && cosine > best[j] {
-                best[j] = cosine;
-                arg[j] = slot as u32;
+            if c[j] >= bar[j] && c[j] > self.cosine[j] {
+                self.cosine[j] = c[j];
+                bar[j] = c[j];
+                self.entry[j] = slot as u32;
             }
         }
     }
-    let mut out = [None; LANES];
-    for j in 0..LANES {
-        if arg[j] != u32::MAX {
-            out[j] = Some(Match {
-                entry: arg[j],
-                cosine: best[j],
-            });
+
+    fn matches(&self) -> [Option<Match>; LANES] {
+        let mut out = [None; LANES];
+        for j in 0..LANES {
+            if self.entry[j] != u32::MAX {
+                out[j] = Some(Match {
+                    entry: self.entry[j],
+                    cosine: self.cosine[j],
+                });
+            }
         }
+        out
     }
-    out
-}
-
-#[inline(always)]
-fn add(acc: &mut [f32; LANES], table: &[f32], at: usize) {
-    let row: [f32; LANES] = lane_block(table, at);
-    for j in 0..LANES {
-        acc[j] += row[j];
-    }
-}
-
-#[inline(always)]
-fn lane_block(values: &[f32], at: usize) -> [f32; LANES] {
-    let mut out = [0f32; LANES];
-    out.copy_from_slice(&values[at..at + LANES]);
-    out
 }

@@ -189,35 +189,7 @@ proptest! {
         let r = procedure(&mut Mix(query_seed), &shape, shape.units);
         let mut out = Reconstruction::new(&shape);
         banks.reconstruct(&r, &mut out).unwrap();
-        let q = shape.chunks;
-        let eps = 1e-4;
-        for layer in 0..shape.layers {
-            for polarity in [Polarity::Plus, Polarity::Minus] {
-                for slot in 0..shape.slots {
-                    let at = (layer * shape.slots + slot) * q;
-                    let original = &r[at..at + q];
-                    let rebuilt = &out.procedure(polarity)[at..at + q];
-                    let best = banks
-                        .entries(layer, polarity)
-                        .map(|e| cosine_f64(&book, shape.unit_dim, original, e))
-                        .fold(f64::NEG_INFINITY, f64::max);
-                    match out.matched(layer, polarity, slot) {
-                        Some(m) => {
-                            let entry = banks.entry(layer, polarity, m.entry as usize);
-                            let c = cosine_f64(&book, shape.unit_dim, original, entry);
-                            prop_assert_eq!(rebuilt, entry);
-                            prop_assert!(c >= threshold as f64 - eps, "matched below υ: {}", c);
-                            prop_assert!(c >= best - eps, "matched {} but {} exists", c, best);
-                            prop_assert!((m.cosine as f64 - c).abs() < eps);
-                        }
-                        None => {
-                            prop_assert_eq!(rebuilt, original);
-                            prop_assert!(best < threshold as f64 + eps, "missed {} ≥ υ", best);
-                        }
-                    }
-                }
-            }
-        }
+        check_against_brute_force(&banks, &book, threshold, &r, &out)?;
     }
 
     #[test]
@@ -249,6 +221,91 @@ proptest! {
         prop_assert_eq!(reopened.seq(), ops.len() as u64);
         model.assert_matches(&reopened);
     }
+}
+
+/// Checks `out` (the reconstruction of `r`) slot by slot against f64 cosines of the decoded
+/// vectors: a match is the most similar entry and at or above υ; no match means none is.
+fn check_against_brute_force(
+    banks: &Banks,
+    book: &[f32],
+    threshold: f32,
+    r: &[u8],
+    out: &Reconstruction,
+) -> Result<(), TestCaseError> {
+    let shape = *banks.shape();
+    let q = shape.chunks;
+    let eps = 1e-4;
+    for layer in 0..shape.layers {
+        for polarity in [Polarity::Plus, Polarity::Minus] {
+            for slot in 0..shape.slots {
+                let at = (layer * shape.slots + slot) * q;
+                let original = &r[at..at + q];
+                let rebuilt = &out.procedure(polarity)[at..at + q];
+                let best = banks
+                    .entries(layer, polarity)
+                    .map(|e| cosine_f64(book, shape.unit_dim, original, e))
+                    .fold(f64::NEG_INFINITY, f64::max);
+                match out.matched(layer, polarity, slot) {
+                    Some(m) => {
+                        let entry = banks.entry(layer, polarity, m.entry as usize);
+                        let c = cosine_f64(book, shape.unit_dim, original, entry);
+                        prop_assert_eq!(rebuilt, entry);
+                        prop_assert!(c >= threshold as f64 - eps, "matched below υ: {}", c);
+                        prop_assert!(c >= best - eps, "matched {} but {} exists", c, best);
+                        prop_assert!((m.cosine as f64 - c).abs() < eps);
+                    }
+                    None => {
+                        prop_assert_eq!(rebuilt, original);
+                        prop_assert!(best < threshold as f64 + eps, "missed {} ≥ υ", best);
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn reconstruction_on_a_smollm2_shape_matches_brute_force() {
+    // K=256, d=32, q=18, S=8, two layers; banks of random procedures plus variants of the
+    // query with one or two units of each composite procedure changed, whose cosines fall on both sides of υ = 0.95.
+    let shape = Shape {
+        units: 256,
+        unit_dim: 32,
+        chunks: 18,
+        slots: 8,
+        layers: 2,
+        capacity_plus: 1024,
+        capacity_minus: 512,
+    };
+    let book = book(42, shape.units, shape.unit_dim);
+    let gram = Gram::from_book(&book, shape.units, shape.unit_dim).unwrap();
+    let mut banks = Banks::in_memory(shape, gram, DEFAULT_THRESHOLD).unwrap();
+    let mut m = Mix(9);
+    let r = procedure(&mut m, &shape, 256);
+    let (mut near, mut far) = (0, 0);
+    for event in 0..150 {
+        let mut p = procedure(&mut m, &shape, 256);
+        if event % 10 == 0 {
+            p.copy_from_slice(&r);
+            for tuple in p.chunks_mut(shape.chunks) {
+                for _ in 0..1 + m.below(2) {
+                    tuple[m.below(shape.chunks)] = m.below(256) as u8;
+                }
+            }
+        }
+        let polarity = polarity_of(event / 10);
+        banks.insert(polarity, &p).unwrap();
+    }
+    let mut out = Reconstruction::new(&shape);
+    banks.reconstruct(&r, &mut out).unwrap();
+    check_against_brute_force(&banks, &book, DEFAULT_THRESHOLD, &r, &out).unwrap();
+    for polarity in [Polarity::Plus, Polarity::Minus] {
+        let matched = out.matched_count(polarity);
+        near += matched;
+        far += shape.layers * shape.slots - matched;
+    }
+    assert!(near > 0 && far > 0, "{near} slots matched, {far} did not");
 }
 
 #[test]
