@@ -285,15 +285,11 @@ impl Best {
     }
 
     fn matches(&self) -> [Option<Match>; LANES] {
-        let mut out = [None; LANES];
-        for j in 0..LANES {
-            if self.entry[j] != u32::MAX {
-                out[j] = Some(Match {
-                    entry: self.entry[j],
-                    cosine: self.cosine[j],
-                });
-            }
-        }
-        out
+        std::array::from_fn(|j| {
+            (self.entry[j] != u32::MAX).then_some(Match {
+                entry: self.entry[j],
+                cosine: self.cosine[j],
+            })
+        })
     }
 }
