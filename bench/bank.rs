@@ -88,7 +88,7 @@ fn main() {
     );
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     for layers in [2, 4] {
-        for capacity in [16, 64, 256, 1024, 4096] {
+        for capacity in [16, 32, 64, 128, 256, 1024, 4096] {
             let shape = shape(layers, capacity);
             let mut banks = filled(shape, capacity);
             let r = procedure(&shape, 999_999);

@@ -3,15 +3,16 @@
 //! that cosine similarity is at least υ, and kept otherwise.
 //!
 //! The scan is the runtime's per-plan cost of the banks, so it is shaped for it: the S
-//! queries of a layer are scored together against each bank entry. For query slot i and
-//! chunk r the Gram row G[a_ir] is laid out as `table[r][k][i]` (S padded to lanes of 8),
-//! so an entry e's S dot products are Σ_r table[r][e_r][..]: q contiguous 8-wide loads and
-//! adds per entry, no gathers. Building the table costs q·K·S writes per layer, shared by
-//! both polarities, and is skipped when both banks of a layer are empty.
+//! queries of a layer are scored together against each bank entry. For a block of 8 query
+//! slots i and chunk r, `table[block][r][k]` holds G[a_ir][k] for the 8 slots as one f32x8,
+//! so an entry e's 8 dot products are Σ_r table[block][r][e_r]: q vector loads and adds
+//! per entry, no gathers, and no bounds checks (a row has 256 places, indexed by a u8).
+//! Building the table costs q·K·S writes per layer, shared by both polarities; it is
+//! skipped for small banks (scored straight from G) and when both banks are empty.
 
 use super::gram::Gram;
 use super::ring::Ring;
-use super::{Polarity, Shape};
+use super::{MAX_UNITS, Polarity, Shape};
 use wide::f32x8;
 
 /// Query slots scored together: one f32x8 (an AVX register, two SSE or NEON registers).
@@ -95,8 +96,8 @@ impl Reconstruction {
 pub(crate) struct Scratch {
     /// Blocks of 8 query slots: ceil(S / 8).
     blocks: usize,
-    /// q × K × blocks: table[(r·K + k)·blocks + i/8][i%8] = G[a_ir][k].
-    table: Box<[f32x8]>,
+    /// blocks × q rows of MAX_UNITS (K used): table[block·q + r][k][i] = G[a_(8·block+i),r][k].
+    table: Box<[[f32x8; MAX_UNITS]]>,
     /// 1/|c_i| per query slot, in blocks (0 for padding lanes, which therefore never match).
     query_inverse_norms: Box<[f32x8]>,
 }
@@ -106,7 +107,7 @@ impl Scratch {
         let blocks = shape.slots.div_ceil(LANES);
         Self {
             blocks,
-            table: vec![f32x8::ZERO; shape.chunks * shape.units * blocks].into_boxed_slice(),
+            table: vec![[f32x8::ZERO; MAX_UNITS]; blocks * shape.chunks].into_boxed_slice(),
             query_inverse_norms: vec![f32x8::ZERO; blocks].into_boxed_slice(),
         }
     }
@@ -132,9 +133,10 @@ pub(crate) fn reconstruct_layer(
     if entries == 0 {
         return;
     }
-    // The table costs q·K·S writes; scoring without it costs q·S look-ups per entry, so it
-    // pays off from about K entries (bench/results/bank.md).
-    let tabled = entries >= gram.units();
+    // The table costs q·K·S writes; scoring straight from G costs q·S scalar look-ups per
+    // entry, about 9 times a tabled entry's cost: the table pays off from about K/2
+    // entries (bench/results/bank.md).
+    let tabled = 2 * entries >= gram.units();
     if tabled {
         fill_table(gram, queries, chunks, scratch);
     }
@@ -147,7 +149,7 @@ pub(crate) fn reconstruct_layer(
         };
         for block in 0..scratch.blocks {
             let best = if tabled {
-                scan_table(bank, threshold, gram.units(), chunks, block, scratch)
+                scan_table(bank, threshold, chunks, block, scratch)
             } else {
                 scan_direct(gram, bank, threshold, queries, chunks, block)
             };
@@ -181,11 +183,11 @@ fn fill_table(gram: &Gram, queries: &[u8], chunks: usize, scratch: &mut Scratch)
             for (j, query) in lanes.chunks_exact(chunks).enumerate() {
                 units_r[j] = query[r];
             }
-            // G is symmetric: G[a_jr][k] = G[k][a_jr], eight reads from row k per block.
-            for k in 0..units {
+            // G is symmetric: G[a_jr][k] = G[k][a_jr], eight reads from row k.
+            let out = &mut scratch.table[block * chunks + r][..units];
+            for (k, lanes) in out.iter_mut().enumerate() {
                 let row = gram.row(k as u8);
-                scratch.table[(r * units + k) * blocks + block] =
-                    f32x8::new(units_r.map(|a| row[a as usize]));
+                *lanes = f32x8::new(units_r.map(|a| row[a as usize]));
             }
         }
     }
@@ -196,30 +198,29 @@ fn fill_table(gram: &Gram, queries: &[u8], chunks: usize, scratch: &mut Scratch)
 fn scan_table(
     bank: &Ring,
     threshold: f32,
-    units: usize,
     chunks: usize,
     block: usize,
     scratch: &Scratch,
 ) -> [Option<Match>; LANES] {
-    let blocks = scratch.blocks;
-    let table = &scratch.table[..];
+    let table = &scratch.table[block * chunks..][..chunks];
     let query_inv = scratch.query_inverse_norms[block];
     let mut best = Best::new(threshold);
     let entries = bank.codes().chunks_exact(chunks);
     for (slot, (entry, &entry_inv)) in entries.zip(bank.inverse_norms()).enumerate() {
-        // Two accumulators (even and odd chunks) halve the add latency chain.
-        let (mut even, mut odd) = (f32x8::ZERO, f32x8::ZERO);
-        let mut pairs = entry.chunks_exact(2);
-        let mut at = block;
-        for pair in &mut pairs {
-            even += table[at + pair[0] as usize * blocks];
-            odd += table[at + (units + pair[1] as usize) * blocks];
-            at += 2 * units * blocks;
+        // Four accumulators keep four independent add chains in flight.
+        let mut acc = [f32x8::ZERO; 4];
+        let mut rows = table.chunks_exact(4);
+        let mut units = entry.chunks_exact(4);
+        for (row, unit) in (&mut rows).zip(&mut units) {
+            for j in 0..4 {
+                acc[j] += row[j][unit[j] as usize];
+            }
         }
-        if let [last] = pairs.remainder() {
-            even += table[at + *last as usize * blocks];
+        for (row, &unit) in rows.remainder().iter().zip(units.remainder()) {
+            acc[0] += row[unit as usize];
         }
-        best.offer(slot, (even + odd) * query_inv * f32x8::splat(entry_inv));
+        let dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+        best.offer(slot, dot * query_inv * f32x8::splat(entry_inv));
     }
     best.matches()
 }
