@@ -353,8 +353,9 @@ impl BankFile {
     }
 }
 
-/// Writes a new, empty bank file next to `path` and renames it into place, so that a crash
-/// while creating leaves either no bank file or a complete one.
+/// Writes a new, empty bank file next to `path` and links it into place, so that a crash
+/// while creating leaves either no bank file or a complete one (and at worst a stray
+/// `<name>.tmp<pid>`).
 fn create(path: &Path, header: &Header, size: usize) -> std::io::Result<()> {
     let mut name = path.file_name().unwrap_or_default().to_owned();
     name.push(format!(".tmp{}", std::process::id()));
@@ -377,7 +378,14 @@ fn create(path: &Path, header: &Header, size: usize) -> std::io::Result<()> {
     }
     file.sync_all()?;
     drop(file);
-    std::fs::rename(&tmp, path)?;
+    // A hard link never replaces an existing file: if another process created the bank
+    // file meanwhile, its file (maybe already holding updates) wins and ours is dropped.
+    let linked = std::fs::hard_link(&tmp, path);
+    std::fs::remove_file(&tmp)?;
+    match linked {
+        Err(e) if e.kind() != std::io::ErrorKind::AlreadyExists => return Err(e),
+        _ => {}
+    }
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         File::open(dir)?.sync_all()?;
     }
