@@ -55,12 +55,12 @@ impl Gram {
     }
 
     /// Row `a` of G: the dot products of unit `a` with every unit.
-    pub fn row(&self, a: u8) -> &[f32] {
+    pub(crate) fn row(&self, a: u8) -> &[f32] {
         &self.table[a as usize * self.units..][..self.units]
     }
 
     /// |u_a|², the squared norm of unit `a`.
-    pub fn square_norm(&self, a: u8) -> f32 {
+    fn square_norm(&self, a: u8) -> f32 {
         self.table[a as usize * (self.units + 1)]
     }
 
@@ -78,16 +78,6 @@ impl Gram {
             .map(|(&x, &y)| self.row(x)[y as usize])
             .sum()
     }
-
-    /// Cosine similarity of two tuples of the same length, from the table alone.
-    pub fn cosine(&self, a: &[u8], b: &[u8]) -> f32 {
-        let dot: f32 = a
-            .iter()
-            .zip(b)
-            .map(|(&x, &y)| self.row(x)[y as usize])
-            .sum();
-        dot * self.inverse_norm(a) * self.inverse_norm(b)
-    }
 }
 
 #[cfg(test)]
@@ -101,15 +91,15 @@ mod tests {
         assert_eq!(g.row(2), &[3.0, 8.0, 25.0]);
         assert_eq!(g.square_norm(1), 4.0);
         // (e0;e1) · (e2;e2) = 3 + 8 = 11, norms sqrt(5) and sqrt(50).
-        let c = g.cosine(&[0, 1], &[2, 2]);
-        assert!((c - 11.0 / (5f32.sqrt() * 50f32.sqrt())).abs() < 1e-6);
+        assert_eq!(g.dot(&[0, 1], &[2, 2]), 11.0);
+        assert!((g.inverse_norm(&[0, 1]) - 1.0 / 5f32.sqrt()).abs() < 1e-7);
+        assert!((g.inverse_norm(&[2, 2]) - 1.0 / 50f32.sqrt()).abs() < 1e-7);
     }
 
     #[test]
     fn zero_vector_has_cosine_zero() {
         let g = Gram::from_book(&[0.0, 0.0, 1.0, 1.0], 2, 2).unwrap();
         assert_eq!(g.inverse_norm(&[0, 0]), 0.0);
-        assert_eq!(g.cosine(&[0, 0], &[1, 1]), 0.0);
     }
 
     #[test]
