@@ -223,6 +223,7 @@ impl Banks {
         Ok(banks)
     }
 
+    /// The dimensions the banks were made with.
     pub fn shape(&self) -> &Shape {
         &self.shape
     }
@@ -237,7 +238,8 @@ impl Banks {
         self.seq
     }
 
-    /// Entries in the bank of `polarity` at memory layer `layer`.
+    /// Entries in the bank of `polarity` at memory layer `layer` (< L_mem, else a panic,
+    /// as for the other per-bank accessors: layers are the caller's own indices).
     pub fn len(&self, layer: usize, polarity: Polarity) -> usize {
         self.ring(layer, polarity).len()
     }
@@ -307,6 +309,8 @@ impl Banks {
     /// Adds every composite procedure of `procedure` (L_mem × S × q) to its layer's bank of
     /// `polarity` as one event: exact duplicates are skipped, a full bank evicts its oldest
     /// entry. The event is atomic in the bank file: after a crash it is there whole or not.
+    /// If making it durable fails, the banks in memory keep it but refuse later updates
+    /// (`BankError::Poisoned`); reopening the file gives every acknowledged update.
     pub fn insert(
         &mut self,
         polarity: Polarity,
