@@ -59,8 +59,10 @@ fn open(path: &Path) -> Banks {
         .unwrap_or_else(|e| panic!("the bank file must load after a kill: {e}"))
 }
 
-/// The writer process: continues the stream from what the file holds, until killed.
+/// The writer process: continues the stream from what the file holds, until killed. Not a
+/// test of its own: `a_writer_killed_at_any_point…` runs it with `--ignored`.
 #[test]
+#[ignore = "the writer process of the crash test, which runs it"]
 fn crash_writer() {
     let Some(path) = std::env::var_os(ENV) else {
         return;
@@ -86,7 +88,13 @@ fn a_writer_killed_at_any_point_leaves_every_acknowledged_update() {
         let wait_acks = rng % 8;
         let extra_us = (rng >> 8) % 3000;
         let mut child = Command::new(&exe)
-            .args(["--exact", "crash_writer", "--nocapture", "--test-threads=1"])
+            .args([
+                "--exact",
+                "crash_writer",
+                "--ignored",
+                "--nocapture",
+                "--test-threads=1",
+            ])
             .env(ENV, &path)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
