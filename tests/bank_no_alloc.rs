@@ -87,7 +87,7 @@ fn allocations_while_planning(banks: &mut Banks) -> usize {
         let task = task as u64;
         banks.reconstruct(r, &mut out).expect("reconstruct");
         pending.remember(task, &out);
-        let outcome = if mix(task) % 3 == 0 {
+        let outcome = if mix(task).is_multiple_of(3) {
             Outcome::Failure
         } else {
             Outcome::Success
