@@ -60,9 +60,9 @@ fn open(path: &Path) -> Banks {
 }
 
 /// The writer process: continues the stream from what the file holds, until killed. Not a
-/// test of its own: `a_writer_killed_at_any_point…` runs it with `--ignored`.
+/// test of its own: it does nothing unless `a_writer_killed_at_any_point…` re-runs this
+/// binary with the bank file's path in the environment.
 #[test]
-#[ignore = "the writer process of the crash test, which runs it"]
 fn crash_writer() {
     let Some(path) = std::env::var_os(ENV) else {
         return;
@@ -91,7 +91,6 @@ fn a_writer_killed_at_any_point_leaves_every_acknowledged_update() {
             .args([
                 "--exact",
                 "crash_writer",
-                "--ignored",
                 "--nocapture",
                 "--test-threads=1",
             ])
