@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use nesypr::model::gguf::{GgufFile, Summary};
+use nesypr::pddl;
 
 #[derive(Parser)]
 #[command(
@@ -23,6 +24,14 @@ enum Command {
     Inspect {
         /// The .gguf file (default model: assets/smollm2/SmolLM2-135M-Instruct.Q4_1.gguf).
         file: PathBuf,
+    },
+    /// Run a plan on a PDDL problem: the first failing step and precondition, the
+    /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
+    Validate {
+        domain: PathBuf,
+        problem: PathBuf,
+        /// One action per line: `(move a b)`, `move(a:t, b:t)` or `move a b`.
+        plan: PathBuf,
     },
 }
 
@@ -48,6 +57,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Inspect { file } => {
             let gguf = GgufFile::open(&file)?;
             println!("{}", Summary::read(&gguf)?);
+        }
+        Command::Validate {
+            domain,
+            problem,
+            plan,
+        } => {
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let task = pddl::GroundTask::new(&d, &p)?;
+            let steps = pddl::read_plan(&plan)?;
+            let v = task.validate(&steps, &plan.display().to_string())?;
+            println!("{v}");
+            if !v.valid() {
+                return Ok(ExitCode::FAILURE);
+            }
         }
     }
     Ok(ExitCode::SUCCESS)
