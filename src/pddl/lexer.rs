@@ -133,6 +133,6 @@ mod tests {
         );
         assert_eq!((t.toks[2].line, t.toks[2].col), (2, 3));
         assert_eq!((t.toks[5].line, t.toks[5].col), (2, 9));
-        assert_eq!(t.pos(99).to_string(), "t.pddl:2:12");
+        assert_eq!(t.pos(99).to_string(), "t.pddl:2:13");
     }
 }

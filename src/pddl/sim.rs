@@ -91,3 +91,65 @@ impl GroundTask {
             .map(|(i, _)| i)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::pddl::{Domain, GroundTask, Problem};
+
+    const DOMAIN: &str = "(define (domain sem)
+      (:requirements :adl)
+      (:predicates (a) (b) (c) (lamp ?x) (lit ?x))
+      ; deletes and adds (b): the add wins
+      (:action both :parameters () :precondition (a) :effect (and (not (b)) (b) (not (a))))
+      ; a conditional effect reads the state before the action, not after (not (a))
+      (:action cond :parameters () :precondition () :effect (and (not (a)) (when (a) (c))))
+      ; toggle every lamp: each condition is evaluated before any lamp changes
+      (:action toggle :parameters () :precondition ()
+        :effect (forall (?x) (and (when (lit ?x) (not (lit ?x))) (when (not (lit ?x)) (lit ?x))))))";
+
+    fn task(init: &str) -> GroundTask {
+        let d = Domain::parse(DOMAIN, "sem.pddl").expect("domain parses");
+        let p = Problem::parse(
+            &format!("(define (problem p) (:domain sem) (:objects l1 l2) (:init {init}) (:goal (and (b) (c) (lit l1))))"),
+            "p.pddl",
+            &d,
+        )
+        .expect("problem parses");
+        GroundTask::new(&d, &p).expect("grounds")
+    }
+
+    fn op(t: &GroundTask, name: &str) -> usize {
+        let s = t.schema_index(name).expect("schema");
+        t.operator(s, &[]).expect("operator")
+    }
+
+    fn holds(t: &GroundTask, s: &crate::pddl::State, fact: &str) -> bool {
+        s.facts().any(|f| t.fact_name(f) == fact)
+    }
+
+    #[test]
+    fn delete_before_add() {
+        let t = task("(a) (b)");
+        let o = &t.operators[op(&t, "both")];
+        assert!(o.applicable(&t.init));
+        let s = o.apply(&t.init);
+        assert!(holds(&t, &s, "(b)") && !holds(&t, &s, "(a)"));
+        assert!(!o.applicable(&s));
+    }
+
+    #[test]
+    fn conditional_effects_see_the_state_before() {
+        let t = task("(a) (lit l1)");
+        let s = t.operators[op(&t, "cond")].apply(&t.init);
+        assert!(holds(&t, &s, "(c)") && !holds(&t, &s, "(a)"));
+        let s = t.operators[op(&t, "toggle")].apply(&s);
+        assert!(!holds(&t, &s, "(lit l1)") && holds(&t, &s, "(lit l2)"));
+        assert_eq!(
+            t.goals_met(&t.init),
+            1,
+            "(lit l1) holds, (b) and (c) do not"
+        );
+        assert_eq!(t.goals_met(&s), 1, "(c) holds now, (lit l1) not");
+        assert!(!t.is_goal(&s));
+    }
+}
