@@ -94,6 +94,13 @@ pub enum ParseError {
 /// Why a parsed domain and problem could not be grounded.
 #[derive(Debug, thiserror::Error)]
 pub enum GroundError {
+    /// Only for ASTs not made by the parser, which checks all of this with positions.
+    #[error("{what} `{name}` is not declared (in `{context}`)")]
+    Undeclared {
+        what: &'static str,
+        name: String,
+        context: String,
+    },
     #[error("too many {what}: {count} (the limit is {limit})")]
     TooMany {
         what: &'static str,

@@ -305,7 +305,8 @@ struct Grounder<'a> {
 }
 
 impl GroundTask {
-    /// Grounds `problem` over `domain` (the problem must have been parsed against it).
+    /// Grounds `problem` over `domain`. Meant for a problem parsed against the domain; an
+    /// AST built otherwise with an undeclared name is refused with `Undeclared`.
     pub fn new(domain: &Domain, problem: &Problem) -> Result<GroundTask, GroundError> {
         let mut g = Grounder::new(domain, problem)?;
         let schemas = domain
@@ -688,6 +689,26 @@ impl<'a> Grounder<'a> {
                 v.push(i as u32);
             }
         }
+        let g_objects = &objects;
+        let pred_set: HashSet<&str> = domain.predicates.iter().map(|p| p.name.as_str()).collect();
+        let names = Names {
+            objects: g_objects,
+            predicates: &pred_set,
+        };
+        for a in &domain.actions {
+            let mut scope: Vec<&str> = a.params.iter().map(|p| p.name.as_str()).collect();
+            names.formula(&a.precondition, &mut scope, &a.name)?;
+            names.effect(&a.effect, &mut scope, &a.name)?;
+        }
+        for f in &problem.init {
+            names.atom(
+                &f.predicate,
+                f.args.iter().map(|o| Term::Const(o.clone())),
+                &[],
+                "init",
+            )?;
+        }
+        names.formula(&problem.goal, &mut vec![], "goal")?;
         let predicates: HashMap<&str, u32> = domain
             .predicates
             .iter()
@@ -802,7 +823,7 @@ impl<'a> Grounder<'a> {
                     .rev()
                     .find(|(n, _)| n == v)
                     .map(|(_, i)| *i)
-                    .expect("the parser checked that every variable is in scope"),
+                    .expect("`Names` checked that every variable is in scope"),
             ),
             Term::Const(c) => LTerm::Obj(self.objects[c.as_str()]),
         }
@@ -1094,11 +1115,177 @@ impl<'a> Grounder<'a> {
     }
 }
 
+/// Checks that every name of an AST resolves, so that grounding an AST built by hand
+/// (not by the parser, which checks this with positions) cannot panic.
+struct Names<'n, 'a> {
+    objects: &'n HashMap<&'a str, ObjectId>,
+    predicates: &'n HashSet<&'a str>,
+}
+
+impl<'a> Names<'_, 'a> {
+    fn undeclared(what: &'static str, name: &str, context: &str) -> GroundError {
+        GroundError::Undeclared {
+            what,
+            name: name.into(),
+            context: context.into(),
+        }
+    }
+
+    fn atom(
+        &self,
+        pred: &str,
+        args: impl Iterator<Item = Term>,
+        scope: &[&str],
+        context: &str,
+    ) -> Result<(), GroundError> {
+        if !self.predicates.contains(pred) {
+            return Err(Self::undeclared("predicate", pred, context));
+        }
+        for t in args {
+            self.term(&t, scope, context)?;
+        }
+        Ok(())
+    }
+
+    fn term(&self, t: &Term, scope: &[&str], context: &str) -> Result<(), GroundError> {
+        match t {
+            Term::Var(v) if !scope.contains(&v.as_str()) => {
+                Err(Self::undeclared("variable", v, context))
+            }
+            Term::Const(c) if !self.objects.contains_key(c.as_str()) => {
+                Err(Self::undeclared("object", c, context))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    fn formula(
+        &self,
+        f: &'a Formula,
+        scope: &mut Vec<&'a str>,
+        context: &str,
+    ) -> Result<(), GroundError> {
+        match f {
+            Formula::Atom(a) => self.atom(&a.predicate, a.args.iter().cloned(), scope, context),
+            Formula::Eq(a, b) => {
+                self.term(a, scope, context)?;
+                self.term(b, scope, context)
+            }
+            Formula::Not(x) => self.formula(x, scope, context),
+            Formula::And(v) | Formula::Or(v) => {
+                v.iter().try_for_each(|x| self.formula(x, scope, context))
+            }
+            Formula::Imply(a, b) => {
+                self.formula(a, scope, context)?;
+                self.formula(b, scope, context)
+            }
+            Formula::Exists(vars, x) | Formula::Forall(vars, x) => {
+                let n = scope.len();
+                scope.extend(vars.iter().map(|v| v.name.as_str()));
+                let r = self.formula(x, scope, context);
+                scope.truncate(n);
+                r
+            }
+        }
+    }
+
+    fn effect(
+        &self,
+        e: &'a Effect,
+        scope: &mut Vec<&'a str>,
+        context: &str,
+    ) -> Result<(), GroundError> {
+        match e {
+            Effect::Add(a) | Effect::Del(a) => {
+                self.atom(&a.predicate, a.args.iter().cloned(), scope, context)
+            }
+            Effect::And(v) => v.iter().try_for_each(|x| self.effect(x, scope, context)),
+            Effect::Forall(vars, x) => {
+                let n = scope.len();
+                scope.extend(vars.iter().map(|v| v.name.as_str()));
+                let r = self.effect(x, scope, context);
+                scope.truncate(n);
+                r
+            }
+            Effect::When(c, x) => {
+                self.formula(c, scope, context)?;
+                self.effect(x, scope, context)
+            }
+            Effect::IncreaseCost(_) => Ok(()),
+        }
+    }
+}
+
 fn negate_literal(g: G) -> G {
     match g {
         G::True => G::False,
         G::False => G::True,
         G::C(Cond::Fact(a)) => G::C(Cond::NotFact(a)),
         G::C(c) => G::C(c), // only called on literals
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DOMAIN: &str = "(define (domain g) (:requirements :adl :typing)
+      (:types room)
+      (:predicates (at ?r - room) (door ?a ?b - room) (lit ?r - room))
+      (:action go :parameters (?a ?b - room)
+        :precondition (and (at ?a) (door ?a ?b) (not (= ?a ?b)))
+        :effect (and (not (at ?a)) (at ?b)))
+      (:action light :parameters (?r - room) :precondition (exists (?s - room) (and (at ?s) (door ?s ?r)))
+        :effect (lit ?r)))";
+
+    fn task() -> GroundTask {
+        let d = Domain::parse(DOMAIN, "g.pddl").expect("parses");
+        let p = Problem::parse(
+            "(define (problem p) (:domain g) (:objects r1 r2 r3 r4 - room)
+             (:init (at r1) (door r1 r2) (door r2 r1) (door r4 r3))
+             (:goal (and (lit r1) (at r2) (lit r3))))",
+            "p.pddl",
+            &d,
+        )
+        .expect("parses");
+        GroundTask::new(&d, &p).expect("grounds")
+    }
+
+    #[test]
+    fn statics_prune_and_unreachable_atoms_fold() {
+        let t = task();
+        let names: Vec<String> = (0..t.operators.len()).map(|o| t.operator_name(o)).collect();
+        // `door` is static: only r1→r2 and r2→r1; r3, r4 are never reached.
+        assert_eq!(
+            names,
+            ["(go r1 r2)", "(go r2 r1)", "(light r1)", "(light r2)"]
+        );
+        let facts: Vec<String> = (0..t.facts.len() as u32).map(|f| t.fact_name(f)).collect();
+        assert_eq!(facts, ["(at r1)", "(lit r1)", "(at r2)", "(lit r2)"]);
+        // (lit r3) can never hold: its sub-goal is the condition that never holds.
+        assert_eq!(t.goal[2], Condition::never());
+        assert_eq!(t.goals_met(&t.init), 0);
+        // `exists` over the static `door` became a plain fact list.
+        let light = &t.operators[2];
+        assert!(light.pre.is_literal_conjunction() && light.pre.neg.is_empty());
+        let pre: Vec<String> = light.pre.pos.iter().map(|&f| t.fact_name(f)).collect();
+        assert_eq!(pre, ["(at r2)"]);
+    }
+
+    #[test]
+    fn hand_made_ast_with_undeclared_names_is_refused() {
+        let d = Domain::parse(DOMAIN, "g.pddl").expect("parses");
+        let mut p = Problem::parse(
+            "(define (problem p) (:domain g) (:objects r1 - room) (:init) (:goal (at r1)))",
+            "p.pddl",
+            &d,
+        )
+        .expect("parses");
+        p.goal = Formula::Atom(ast::Atom {
+            predicate: "at".into(),
+            args: vec![Term::Const("nowhere".into())],
+        });
+        let e = GroundTask::new(&d, &p).expect_err("undeclared").to_string();
+        assert_eq!(e, "object `nowhere` is not declared (in `goal`)");
     }
 }
