@@ -67,7 +67,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let p = pddl::Problem::from_file(&problem, &d)?;
             let task = pddl::GroundTask::new(&d, &p)?;
             let steps = pddl::read_plan(&plan)?;
-            let v = task.validate(&steps, &plan.display().to_string())?;
+            let v = task.validate(&steps, &plan.display().to_string());
             println!("{v}");
             if !v.valid() {
                 return Ok(ExitCode::FAILURE);

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nesypr::pddl::{Domain, GroundTask, Problem, Step};
+use nesypr::pddl::{Domain, Failure, GroundTask, Problem, Step};
 
 fn assets() -> PathBuf {
     nesypr::assets::dir()
@@ -110,7 +110,7 @@ fn virtualhome_problems_ground_and_gold_plans_validate() {
                 })
                 .collect();
             assert!(!t.is_goal(&t.init), "{id}: the goal holds before any step");
-            let v = t.validate(&steps, &id).unwrap_or_else(|e| panic!("{e}"));
+            let v = t.validate(&steps, &id);
             if v.valid() {
                 reached += 1;
             } else {
@@ -160,7 +160,7 @@ fn alfworld_domain_parses_and_grounds_with_a_problem() {
         (gotolocation agent1 loc_fridge loc_counter countertop1)
         (putobject agent1 loc_counter apple1 countertop1 appletype countertoptype)";
     let steps = nesypr::pddl::parse_plan(plan, "plan").unwrap_or_else(|e| panic!("{e}"));
-    let v = t.validate(&steps, "plan").unwrap_or_else(|e| panic!("{e}"));
+    let v = t.validate(&steps, "plan");
     assert!(v.valid(), "{v}");
     let cost: u32 = steps
         .iter()
@@ -177,11 +177,11 @@ fn alfworld_domain_parses_and_grounds_with_a_problem() {
         "bad",
     )
     .unwrap_or_else(|e| panic!("{e}"));
-    let v = t.validate(&bad, "bad").unwrap_or_else(|e| panic!("{e}"));
+    let v = t.validate(&bad, "bad");
     let f = v.failure.clone().expect("step 2 fails");
     assert_eq!(
-        (f.index, f.precondition.as_str()),
-        (1, "(holds agent1 apple1)")
+        (f.index, &f.reason),
+        (1, &Failure::Precondition("(holds agent1 apple1)".into()))
     );
     assert_eq!(v.goals_met(), 1, "the apple is still on the countertop");
 }
@@ -243,7 +243,7 @@ fn pddlgym_plans_in_both_forms() {
     let t = ground(&d, &dir.join("minecraft/problem1.pddl"));
     let fd = "(move loc-3-2 loc-1-3)\n(pick grass-0 loc-3-2)\n(equip grass-0 agent)\n(move loc-2-4 loc-3-2)\n; cost = 4 (unit cost)\n";
     let steps = nesypr::pddl::parse_plan(fd, "fd").unwrap_or_else(|e| panic!("{e}"));
-    let v = t.validate(&steps, "fd").unwrap_or_else(|e| panic!("{e}"));
+    let v = t.validate(&steps, "fd");
     assert!(v.valid(), "{v}");
     let resolved: Vec<_> = steps
         .iter()
@@ -267,27 +267,37 @@ fn pddlgym_plans_in_both_forms() {
     // Picking where the agent is not: step 1 fails on `(at grass-0 loc-1-3)`.
     let bad =
         nesypr::pddl::parse_plan("pick(grass-0:moveable, loc-1-3:static)", "bad").expect("parses");
-    let v = t.validate(&bad, "bad").expect("resolves");
+    let v = t.validate(&bad, "bad");
     let f = v.failure.expect("fails");
     assert_eq!(
-        (f.index, f.line, f.precondition.as_str()),
-        (0, 1, "(at grass-0 loc-1-3)")
+        (f.index, f.line, &f.reason),
+        (0, 1, &Failure::Precondition("(at grass-0 loc-1-3)".into()))
     );
     // Moving to a square without its action literal fails on that literal, even though
     // grounding folded it away.
     let bad = nesypr::pddl::parse_plan("(move loc-1-3 loc-1-3)", "bad").expect("parses");
-    let v = t.validate(&bad, "bad").expect("resolves");
+    let v = t.validate(&bad, "bad");
     assert!(
         v.failure.is_none(),
         "move to the square the agent is on is allowed"
     );
     let bad = nesypr::pddl::parse_plan("(move grass-0 loc-1-3)", "bad").expect("parses");
-    let e = t
+    let f = t
         .validate(&bad, "bad")
-        .expect_err("grass-0 is not a location")
-        .to_string();
+        .failure
+        .expect("grass-0 is not a location");
     assert_eq!(
-        e,
-        "bad:1: object `grass-0` is not of type `static` (parameter 1 of `move`)"
+        f.reason,
+        Failure::Unresolved(
+            "bad:1: object `grass-0` is not of type `static` (parameter 1 of `move`)".into()
+        )
     );
+    // A plan that stops being executable still reports the sub-goals of the state reached.
+    let plan = "(move loc-3-2 loc-1-3)\n(fly agent)\n(pick grass-0 loc-3-2)";
+    let v = t.validate(&nesypr::pddl::parse_plan(plan, "p").expect("parses"), "p");
+    assert_eq!(
+        (v.applied, v.failure.as_ref().map(|f| f.index)),
+        (1, Some(1))
+    );
+    assert!(!v.goal_reached && !v.valid());
 }

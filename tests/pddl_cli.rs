@@ -52,7 +52,17 @@ fn inapplicable_step_and_bad_plan_exit_one() {
         out.contains("step 1 (line 1) (equip grass-0 agent) is not applicable: (inventory grass-0) does not hold"),
         "{out}"
     );
-    let (code, _, err) = validate("(fly loc-0-0)\n");
+    let (code, out, _) = validate("(fly loc-0-0)\n");
     assert_eq!(code, 1);
-    assert!(err.contains("plan.txt:1: unknown action `fly`"), "{err}");
+    assert!(
+        out.contains("step 1 (line 1) (fly loc-0-0) cannot be executed: ")
+            && out.contains("plan.txt:1: unknown action `fly`"),
+        "{out}"
+    );
+    let (code, _, err) = validate("(move (loc-0-0)\n");
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("plan.txt:1: cannot read `(move (loc-0-0)` as an action"),
+        "{err}"
+    );
 }

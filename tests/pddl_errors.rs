@@ -158,6 +158,15 @@ fn unexpected_token_and_unsupported() {
         e.starts_with("bad.pddl:1:73: found `assign`, which this engine does not support"),
         "{e}"
     );
+    let e = domain_err(
+        "(define (domain d) (:predicates (p)) (:action a :parameters () :effect (when (p) (increase (total-cost) 1))))",
+    );
+    assert!(
+        e.starts_with(
+            "bad.pddl:1:83: found `increase`, which this engine does not support (a cost inside"
+        ),
+        "{e}"
+    );
     let e = domain_err("(define (domain d) (:requirements :fluents))");
     assert!(
         e.starts_with("bad.pddl:1:35: found `:fluents`, which this engine does not support"),

@@ -68,7 +68,6 @@ fn effect(names: Vec<Term>) -> impl Strategy<Value = Effect> {
     let leaf = prop_oneof![
         atom(names.clone()).prop_map(Effect::Add),
         atom(names.clone()).prop_map(Effect::Del),
-        (0u32..10).prop_map(Effect::IncreaseCost),
     ];
     leaf.prop_recursive(3, 16, 4, move |inner| {
         prop_oneof![
@@ -92,8 +91,9 @@ fn action(i: usize) -> impl Strategy<Value = Action> {
         prop::collection::vec(type_ref(), 3),
         formula(domain_terms()),
         effect(domain_terms()),
+        prop::option::of(0u32..10),
     )
-        .prop_map(move |(tys, precondition, effect)| Action {
+        .prop_map(move |(tys, precondition, effect, cost)| Action {
             name: format!("a{i}"),
             params: PARAMS
                 .iter()
@@ -104,7 +104,11 @@ fn action(i: usize) -> impl Strategy<Value = Action> {
                 })
                 .collect(),
             precondition,
-            effect,
+            // A cost is only allowed at the top of an effect.
+            effect: match cost {
+                Some(n) => Effect::And(vec![effect, Effect::IncreaseCost(n)]),
+                None => effect,
+            },
         })
 }
 

@@ -14,5 +14,5 @@ pub mod state;
 pub use ast::{Domain, Problem};
 pub use error::{GroundError, ParseError, PlanError, Pos};
 pub use ground::{Cond, CondEffect, Condition, FactId, GroundAtom, GroundTask, ObjectId, Operator};
-pub use plan::{Resolved, Step, StepFailure, Validation, parse_plan, read_plan};
+pub use plan::{Failure, Resolved, Step, StepFailure, Validation, parse_plan, read_plan};
 pub use state::State;

@@ -105,11 +105,18 @@ struct Parser<'t> {
     t: &'t Tokens,
     i: usize,
     depth: usize,
+    /// How many `forall`/`when` effects enclose the current one (costs must be outside).
+    conditional: usize,
 }
 
 impl<'t> Parser<'t> {
     fn new(t: &'t Tokens) -> Self {
-        Parser { t, i: 0, depth: 0 }
+        Parser {
+            t,
+            i: 0,
+            depth: 0,
+            conditional: 0,
+        }
     }
 
     fn pos(&self) -> Pos {
@@ -653,16 +660,27 @@ impl<'t> Parser<'t> {
             "forall" => {
                 let n = scope.len();
                 let vars = self.quantified(types, scope)?;
-                let body = self.effect(d, types, scope, names)?;
+                self.conditional += 1;
+                let body = self.effect(d, types, scope, names);
+                self.conditional -= 1;
                 scope.truncate(n);
-                Effect::Forall(vars, Box::new(body))
+                Effect::Forall(vars, Box::new(body?))
             }
             "when" => {
                 let c = self.formula(d, types, scope, names)?;
-                let body = self.effect(d, types, scope, names)?;
-                Effect::When(c, Box::new(body))
+                self.conditional += 1;
+                let body = self.effect(d, types, scope, names);
+                self.conditional -= 1;
+                Effect::When(c, Box::new(body?))
             }
             "increase" => {
+                if self.conditional > 0 {
+                    return Err(ParseError::Unsupported {
+                        pos: hpos,
+                        found: "`increase`".into(),
+                        why: "a cost inside `forall` or `when`; costs are per action",
+                    });
+                }
                 self.open("`(total-cost)`")?;
                 self.keyword("total-cost")?;
                 self.close("`)` after `total-cost`")?;

@@ -164,19 +164,27 @@ impl GroundTask {
         s
     }
 
-    /// Validates `plan` from the initial state; `file` names the plan in errors. A step
-    /// that names an unknown action or object is an error; a step that is not applicable
-    /// ends the run and is reported in the result.
-    pub fn validate(&self, plan: &[Step], file: &str) -> Result<Validation, PlanError> {
-        let resolved = plan
-            .iter()
-            .map(|s| self.resolve(s, file))
-            .collect::<Result<Vec<_>, _>>()?;
+    /// Validates `plan` from the initial state; `file` names the plan in messages. The
+    /// run ends at the first step that cannot be executed: one that names an unknown
+    /// action or object, or a wrongly typed one, or whose precondition does not hold.
+    pub fn validate(&self, plan: &[Step], file: &str) -> Validation {
         let mut state = self.init.clone();
         let mut next = state.clone();
         let mut failure = None;
         let mut applied = 0;
-        for (i, r) in resolved.iter().enumerate() {
+        for (i, step) in plan.iter().enumerate() {
+            let r = match self.resolve(step, file) {
+                Ok(r) => r,
+                Err(e) => {
+                    failure = Some(StepFailure {
+                        index: i,
+                        line: step.line,
+                        action: written(step),
+                        reason: Failure::Unresolved(e.to_string()),
+                    });
+                    break;
+                }
+            };
             let op = self
                 .operator(r.schema, &r.args)
                 .filter(|&o| self.operators[o].applicable(&state));
@@ -189,9 +197,9 @@ impl GroundTask {
                 None => {
                     failure = Some(StepFailure {
                         index: i,
-                        line: plan[i].line,
-                        action: self.fd_form(r),
-                        precondition: self.failing_conjunct(r, &state),
+                        line: step.line,
+                        action: self.fd_form(&r),
+                        reason: Failure::Precondition(self.failing_conjunct(&r, &state)),
                     });
                     break;
                 }
@@ -203,14 +211,14 @@ impl GroundTask {
             .zip(&self.goal_text)
             .map(|(c, t)| (t.to_string(), c.holds(&state)))
             .collect();
-        Ok(Validation {
+        Validation {
             steps: plan.len(),
             applied,
             failure,
             goal_reached: self.is_goal(&state),
             goals,
             state,
-        })
+        }
     }
 
     /// The first top-level conjunct of the step's precondition that does not hold in `s`,
@@ -308,17 +316,36 @@ fn substitute(f: &Formula, names: &[(&str, &str)]) -> Formula {
     }
 }
 
-/// The first step that could not be applied.
+/// `(name arg ...)` of a step as written.
+fn written(s: &Step) -> String {
+    let mut out = format!("({}", s.action);
+    for a in &s.args {
+        out.push(' ');
+        out.push_str(a);
+    }
+    out.push(')');
+    out
+}
+
+/// Why a step could not be executed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Failure {
+    /// Unknown action or object, wrong arity or type: the message of the `PlanError`.
+    Unresolved(String),
+    /// The first precondition conjunct that does not hold, objects substituted.
+    Precondition(String),
+}
+
+/// The first step that could not be executed.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StepFailure {
     /// 0-based index in the plan.
     pub index: usize,
-    /// Its line in the plan text.
+    /// Its line in the plan text (as set in `Step::line`).
     pub line: usize,
     /// The step in FD form.
     pub action: String,
-    /// The first precondition conjunct that fails, objects substituted.
-    pub precondition: String,
+    pub reason: Failure,
 }
 
 /// The outcome of running a plan.
@@ -337,7 +364,7 @@ pub struct Validation {
 }
 
 impl Validation {
-    /// Every step applied and the goal holds: the paper's success.
+    /// Every step executed and the goal holds: the paper's success.
     pub fn valid(&self) -> bool {
         self.failure.is_none() && self.goal_reached
     }
@@ -351,14 +378,22 @@ impl Validation {
 impl std::fmt::Display for Validation {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match &self.failure {
-            Some(x) => writeln!(
-                f,
-                "step {} (line {}) {} is not applicable: {} does not hold",
-                x.index + 1,
-                x.line,
-                x.action,
-                x.precondition
-            )?,
+            Some(x) => match &x.reason {
+                Failure::Precondition(p) => writeln!(
+                    f,
+                    "step {} (line {}) {} is not applicable: {p} does not hold",
+                    x.index + 1,
+                    x.line,
+                    x.action,
+                )?,
+                Failure::Unresolved(e) => writeln!(
+                    f,
+                    "step {} (line {}) {} cannot be executed: {e}",
+                    x.index + 1,
+                    x.line,
+                    x.action,
+                )?,
+            },
             None => writeln!(f, "all {} steps applicable", self.steps)?,
         }
         writeln!(
