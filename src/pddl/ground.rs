@@ -14,7 +14,7 @@
 //!    remaining atoms are the task's facts, numbered densely for the bitset `State`.
 
 use std::collections::{HashMap, HashSet};
-use std::rc::Rc;
+use std::sync::Arc;
 
 use super::ast::{self, Domain, Effect, Formula, OBJECT, Problem, Term, TypeRef};
 use super::error::GroundError;
@@ -82,7 +82,7 @@ pub(crate) enum LTerm {
 }
 
 /// Quantified variables with the objects each ranges over.
-pub(crate) type QVars = Vec<(u16, Rc<[ObjectId]>)>;
+pub(crate) type QVars = Vec<(u16, Arc<[ObjectId]>)>;
 
 /// A lifted formula in negation normal form, names resolved to ids.
 #[derive(Debug, Clone)]
@@ -109,7 +109,7 @@ pub(crate) enum LE {
 pub struct Schema {
     pub name: String,
     /// Parameter names (without `?`) and the objects each may take.
-    pub params: Vec<(String, Rc<[ObjectId]>)>,
+    pub params: Vec<(String, Arc<[ObjectId]>)>,
     /// The precondition's top-level conjuncts as written, for messages.
     pub(crate) pre_text: Vec<Formula>,
     /// The same conjuncts compiled.
@@ -290,6 +290,79 @@ struct Proto {
     cost: u32,
 }
 
+/// The result of the relaxed reachability fixpoint over provisional atoms.
+struct Reach {
+    reached: Vec<bool>,
+    in_init: Vec<bool>,
+    /// Operators whose precondition is relaxed-reachable.
+    on: Vec<bool>,
+    /// Per operator, its conditional effects whose condition is relaxed-reachable.
+    fired: Vec<Vec<bool>>,
+    /// Atoms some reachable operator or conditional effect deletes.
+    deleted: Vec<bool>,
+}
+
+impl Reach {
+    /// Iterates to the fixpoint: deletes and negative literals ignored, so every atom
+    /// and operator of a reachable state is kept (an over-approximation).
+    fn run(protos: &[Proto], init: &[u32], n: usize) -> Reach {
+        let mut reached = vec![false; n];
+        let mut in_init = vec![false; n];
+        for &a in init {
+            reached[a as usize] = true;
+            in_init[a as usize] = true;
+        }
+        let mut on = vec![false; protos.len()];
+        let mut fired: Vec<Vec<bool>> = protos.iter().map(|p| vec![false; p.ceffs.len()]).collect();
+        let mut changed = true;
+        while changed {
+            changed = false;
+            for (i, p) in protos.iter().enumerate() {
+                if !on[i] {
+                    if !relaxed_g(&p.pre, &reached) {
+                        continue;
+                    }
+                    on[i] = true;
+                    for &a in &p.add {
+                        changed |= !std::mem::replace(&mut reached[a as usize], true);
+                    }
+                }
+                for (j, (c, add, _)) in p.ceffs.iter().enumerate() {
+                    if !fired[i][j] && relaxed_g(c, &reached) {
+                        fired[i][j] = true;
+                        for &a in add {
+                            changed |= !std::mem::replace(&mut reached[a as usize], true);
+                        }
+                    }
+                }
+            }
+        }
+        let mut deleted = vec![false; n];
+        for (i, p) in protos.iter().enumerate() {
+            if !on[i] {
+                continue;
+            }
+            for &a in &p.del {
+                deleted[a as usize] = true;
+            }
+            for (j, (_, _, del)) in p.ceffs.iter().enumerate() {
+                if fired[i][j] {
+                    for &a in del {
+                        deleted[a as usize] = true;
+                    }
+                }
+            }
+        }
+        Reach {
+            reached,
+            in_init,
+            on,
+            fired,
+            deleted,
+        }
+    }
+}
+
 /// Names resolved to ids, and the atom table under construction.
 struct Grounder<'a> {
     objects: HashMap<&'a str, ObjectId>,
@@ -370,55 +443,14 @@ impl GroundTask {
             }
         }
 
-        // Relaxed reachability fixpoint.
         let n = g.atom_list.len();
-        let mut reached = vec![false; n];
-        let mut in_init = vec![false; n];
-        for &a in &reached_init {
-            reached[a as usize] = true;
-            in_init[a as usize] = true;
-        }
-        let mut on = vec![false; protos.len()];
-        let mut fired: Vec<Vec<bool>> = protos.iter().map(|p| vec![false; p.ceffs.len()]).collect();
-        let mut changed = true;
-        while changed {
-            changed = false;
-            for (i, p) in protos.iter().enumerate() {
-                if !on[i] {
-                    if !relaxed_g(&p.pre, &reached) {
-                        continue;
-                    }
-                    on[i] = true;
-                    for &a in &p.add {
-                        changed |= !std::mem::replace(&mut reached[a as usize], true);
-                    }
-                }
-                for (j, (c, add, _)) in p.ceffs.iter().enumerate() {
-                    if !fired[i][j] && relaxed_g(c, &reached) {
-                        fired[i][j] = true;
-                        for &a in add {
-                            changed |= !std::mem::replace(&mut reached[a as usize], true);
-                        }
-                    }
-                }
-            }
-        }
-        let mut deleted = vec![false; n];
-        for (i, p) in protos.iter().enumerate() {
-            if !on[i] {
-                continue;
-            }
-            for &a in &p.del {
-                deleted[a as usize] = true;
-            }
-            for (j, (_, _, del)) in p.ceffs.iter().enumerate() {
-                if fired[i][j] {
-                    for &a in del {
-                        deleted[a as usize] = true;
-                    }
-                }
-            }
-        }
+        let Reach {
+            reached,
+            in_init,
+            on,
+            fired,
+            deleted,
+        } = Reach::run(&protos, &reached_init, n);
 
         // Dense fact ids for the atoms that stay variable.
         let mut final_id = vec![u32::MAX; n];
@@ -755,7 +787,7 @@ impl<'a> Grounder<'a> {
         id
     }
 
-    fn domain_of(&self, ty: &TypeRef) -> Rc<[ObjectId]> {
+    fn domain_of(&self, ty: &TypeRef) -> Arc<[ObjectId]> {
         let mut v: Vec<ObjectId> = ty
             .names()
             .iter()
@@ -773,7 +805,7 @@ impl<'a> Grounder<'a> {
     }
 
     fn schema(&mut self, a: &ast::Action) -> Result<Schema, GroundError> {
-        let params: Vec<(String, Rc<[ObjectId]>)> = a
+        let params: Vec<(String, Arc<[ObjectId]>)> = a
             .params
             .iter()
             .map(|p| (p.name.clone(), self.domain_of(&p.ty)))
@@ -1270,6 +1302,12 @@ mod tests {
         assert!(light.pre.is_literal_conjunction() && light.pre.neg.is_empty());
         let pre: Vec<String> = light.pre.pos.iter().map(|&f| t.fact_name(f)).collect();
         assert_eq!(pre, ["(at r2)"]);
+    }
+
+    #[test]
+    fn tasks_can_be_shared_across_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        send_sync::<GroundTask>();
     }
 
     #[test]
