@@ -88,12 +88,7 @@ fn a_writer_killed_at_any_point_leaves_every_acknowledged_update() {
         let wait_acks = rng % 8;
         let extra_us = (rng >> 8) % 3000;
         let mut child = Command::new(&exe)
-            .args([
-                "--exact",
-                "crash_writer",
-                "--nocapture",
-                "--test-threads=1",
-            ])
+            .args(["--exact", "crash_writer", "--nocapture", "--test-threads=1"])
             .env(ENV, &path)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
