@@ -5,10 +5,17 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use nesypr::model::generate::{Stop, generate};
 use nesypr::model::gguf::{GgufFile, Summary};
+use nesypr::model::kv_cache::KvCache;
+use nesypr::model::llama::Model;
+use nesypr::model::tokenizer::Tokenizer;
 
 #[derive(Parser)]
-#[command(version, about = "NeSyPr runtime: whole robot plans in one LM inference")]
+#[command(
+    version,
+    about = "NeSyPr runtime: whole robot plans in one LM inference"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -20,6 +27,22 @@ enum Command {
     Inspect {
         /// The .gguf file (default model: assets/smollm2/SmolLM2-135M-Instruct.Q4_1.gguf).
         file: PathBuf,
+    },
+    /// Greedy generation from a prompt on the mapped GGUF (the backbone alone).
+    Generate {
+        /// The .gguf file.
+        #[arg(long)]
+        model: PathBuf,
+        /// The prompt text, used as given (special tokens such as <|im_start|> are recognized).
+        #[arg(long)]
+        prompt: String,
+        /// Wrap the prompt in the model's chat turn (ChatML: user, then assistant).
+        #[arg(long)]
+        chat: bool,
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
 }
 
@@ -45,6 +68,53 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Inspect { file } => {
             let gguf = GgufFile::open(&file)?;
             println!("{}", Summary::read(&gguf)?);
+        }
+        Command::Generate {
+            model,
+            prompt,
+            chat,
+            max_tokens,
+            threads,
+        } => {
+            let gguf = GgufFile::open(&model)?;
+            let tokenizer = Tokenizer::from_gguf(&gguf)?;
+            let lm = Model::load(&gguf, threads)?;
+            let text = if chat {
+                format!("<|im_start|>user\n{prompt}<|im_end|>\n<|im_start|>assistant\n")
+            } else {
+                prompt
+            };
+            let ids = tokenizer.encode(&text)?;
+            let mut cache = KvCache::new(lm.config(), ids.len() + max_tokens);
+            let mut scratch = lm.scratch(128, 1);
+            let stop = Stop {
+                max_tokens,
+                tokens: tokenizer.control_tokens().to_vec(),
+            };
+            let start = std::time::Instant::now();
+            let mut prefilled = None;
+            let out = generate(
+                &lm,
+                &mut scratch,
+                &mut cache,
+                &ids,
+                &stop,
+                &mut (),
+                &mut |_, _| {
+                    prefilled.get_or_insert_with(std::time::Instant::now);
+                },
+            )?;
+            let end = std::time::Instant::now();
+            let prefilled = prefilled.unwrap_or(end);
+            println!("{}", tokenizer.decode(&out.tokens)?);
+            eprintln!(
+                "{} prompt tokens in {:.3} s, {} generated in {:.3} s ({:?})",
+                ids.len(),
+                (prefilled - start).as_secs_f64(),
+                out.tokens.len(),
+                (end - prefilled).as_secs_f64(),
+                out.stop
+            );
         }
     }
     Ok(ExitCode::SUCCESS)

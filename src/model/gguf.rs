@@ -51,12 +51,11 @@ impl GgufFile {
         // SAFETY: the mapping is read-only; a model file modified while mapped is outside the
         // contract, as for every mmap-based model loader (llama.cpp, candle).
         let mmap = unsafe { Mmap::map(&file) }.map_err(io)?;
-        let content = Content::read(&mut std::io::Cursor::new(&mmap[..])).map_err(|e| {
-            GgufError::Format {
+        let content =
+            Content::read(&mut std::io::Cursor::new(&mmap[..])).map_err(|e| GgufError::Format {
                 path: path.to_owned(),
                 reason: e.to_string(),
-            }
-        })?;
+            })?;
         let gguf = Self {
             path: path.to_owned(),
             mmap: Arc::new(mmap),
@@ -89,11 +88,12 @@ impl GgufFile {
     pub fn tensor_range(&self, info: &TensorInfo) -> Option<std::ops::Range<usize>> {
         let elems = info.shape.elem_count();
         let block = info.ggml_dtype.block_size();
-        if elems % block != 0 {
+        if !elems.is_multiple_of(block) {
             return None;
         }
         let bytes = (elems / block).checked_mul(info.ggml_dtype.type_size())?;
-        let start = usize::try_from(self.content.tensor_data_offset.checked_add(info.offset)?).ok()?;
+        let start =
+            usize::try_from(self.content.tensor_data_offset.checked_add(info.offset)?).ok()?;
         Some(start..start.checked_add(bytes)?)
     }
 
@@ -289,10 +289,6 @@ impl fmt::Display for Summary {
         for (ty, n) in &self.tensor_types {
             writeln!(f, "  {ty:<9} {n:>6}")?;
         }
-        write!(
-            f,
-            "file size:       {:.1} MB",
-            self.file_bytes as f64 / 1e6
-        )
+        write!(f, "file size:       {:.1} MB", self.file_bytes as f64 / 1e6)
     }
 }

@@ -1,0 +1,740 @@
+//! The decoder of the llama (SmolLM2, Llama-3.2) and qwen2 (Qwen2.5) GGUF architectures,
+//! run on weights borrowed from the file mapping.
+//!
+//! Read it as llama2.c's `run.c`: a [`Config`] read from the metadata, a [`Model`] whose
+//! matrices are byte ranges of the mapping (only the small norm and bias vectors are
+//! copied), a [`Scratch`] that owns every activation buffer, sized once, and one
+//! straight-line [`Model::forward`]. A forward pass takes a batch of rows, each a token of
+//! some sequence with its own [`KvCache`]: many rows of one sequence is a prefill, one row
+//! of each of several sequences is batched decoding (the two contrastive branches). A
+//! [`BlockHook`] sees, and may change, the hidden states after every block: that is where
+//! the memory module reads the prompt and adds its gated read.
+
+use std::ops::Range;
+use std::sync::Arc;
+
+use candle_core::quantized::GgmlDType;
+use candle_core::quantized::gguf_file::TensorInfo;
+use memmap2::Mmap;
+use rayon::prelude::*;
+
+use super::gguf::{GgufError, GgufFile};
+use super::kv_cache::KvCache;
+use super::quant::{self, ActBlock, BLOCK, Kernels, WeightType};
+
+/// What can go wrong when loading or running the model.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error(transparent)]
+    Gguf(#[from] GgufError),
+    #[error("{path}: architecture '{arch}' is not supported (llama and qwen2 are)")]
+    Architecture { path: String, arch: String },
+    #[error("{path}: tensor '{name}' is missing")]
+    MissingTensor { path: String, name: String },
+    #[error("{path}: tensor '{name}' has shape {got:?}, expected {want:?}")]
+    Shape {
+        path: String,
+        name: String,
+        got: Vec<usize>,
+        want: Vec<usize>,
+    },
+    #[error(
+        "{path}: tensor '{name}' has type {dtype:?}; supported are Q4_0, Q4_1, Q8_0 for matrices and F32 for vectors (re-quantize the model with llama.cpp's llama-quantize)"
+    )]
+    TensorType {
+        path: String,
+        name: String,
+        dtype: GgmlDType,
+    },
+    #[error("{path}: unsupported configuration: {reason}")]
+    Config { path: String, reason: String },
+    #[error("token id {token} is outside the vocabulary of {vocab}")]
+    Token { token: u32, vocab: usize },
+    #[error("sequence {seq}: {need} more positions do not fit its KV cache ({left} left)")]
+    CacheFull {
+        seq: usize,
+        need: usize,
+        left: usize,
+    },
+    #[error(
+        "batch of {rows} rows over {seqs} sequences exceeds the scratch ({max_rows} rows, {max_seqs} sequences)"
+    )]
+    BatchTooLarge {
+        rows: usize,
+        seqs: usize,
+        max_rows: usize,
+        max_seqs: usize,
+    },
+    #[error("bad batch: {0}")]
+    Batch(String),
+    #[error("cannot start the thread pool: {0}")]
+    Threads(String),
+}
+
+/// How rotary embeddings pair the dimensions of a head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RopeStyle {
+    /// Pairs (2i, 2i+1): llama GGUFs, whose q/k rows the converter permuted for it.
+    Interleaved,
+    /// Pairs (i, i + d/2): qwen2.
+    Halves,
+}
+
+/// The shape of the model, read from the GGUF metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    pub arch: String,
+    pub layers: usize,
+    pub hidden: usize,
+    pub ffn: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub vocab: usize,
+    pub rope_base: f32,
+    pub rope_style: RopeStyle,
+    pub rms_eps: f32,
+    pub context_length: usize,
+}
+
+impl Config {
+    pub fn read(g: &GgufFile) -> Result<Self, ModelError> {
+        let path = g.path().display().to_string();
+        let arch = g.string("general.architecture")?.to_owned();
+        let rope_style = match arch.as_str() {
+            "llama" => RopeStyle::Interleaved,
+            "qwen2" => RopeStyle::Halves,
+            _ => return Err(ModelError::Architecture { path, arch }),
+        };
+        let key = |k: &str| format!("{arch}.{k}");
+        let hidden = g.usize(&key("embedding_length"))?;
+        let heads = g.usize(&key("attention.head_count"))?;
+        let kv_heads = g.usize(&key("attention.head_count_kv")).unwrap_or(heads);
+        let bad = |reason: String| ModelError::Config {
+            path: path.clone(),
+            reason,
+        };
+        if heads == 0 || kv_heads == 0 || heads % kv_heads != 0 || hidden % heads != 0 {
+            return Err(bad(format!(
+                "{heads} heads, {kv_heads} KV heads, hidden {hidden}"
+            )));
+        }
+        let head_dim = g
+            .usize(&key("attention.key_length"))
+            .unwrap_or(hidden / heads);
+        if !head_dim.is_multiple_of(2) || head_dim > MAX_HEAD_DIM {
+            return Err(bad(format!(
+                "head dimension {head_dim} (even, at most {MAX_HEAD_DIM})"
+            )));
+        }
+        if let Ok(d) = g.usize(&key("rope.dimension_count"))
+            && d != head_dim
+        {
+            return Err(bad(format!(
+                "partial rotary embedding ({d} of {head_dim} dimensions)"
+            )));
+        }
+        Ok(Self {
+            layers: g.usize(&key("block_count"))?,
+            hidden,
+            ffn: g.usize(&key("feed_forward_length"))?,
+            heads,
+            kv_heads,
+            head_dim,
+            vocab: g.array("tokenizer.ggml.tokens")?.len(),
+            rope_base: g.f32(&key("rope.freq_base")).unwrap_or(10_000.0),
+            rope_style,
+            rms_eps: g
+                .f32(&key("attention.layer_norm_rms_epsilon"))
+                .unwrap_or(1e-5),
+            context_length: g.usize(&key("context_length"))?,
+            arch,
+        })
+    }
+
+    pub fn q_dim(&self) -> usize {
+        self.heads * self.head_dim
+    }
+
+    pub fn kv_dim(&self) -> usize {
+        self.kv_heads * self.head_dim
+    }
+}
+
+/// The largest head dimension the attention kernel's stack accumulator holds.
+const MAX_HEAD_DIM: usize = 256;
+
+/// A weight matrix: `rows × cols` blocks at `range` of the mapping.
+#[derive(Debug, Clone)]
+struct Matrix {
+    ty: WeightType,
+    range: Range<usize>,
+    rows: usize,
+    cols: usize,
+}
+
+struct Layer {
+    attn_norm: Vec<f32>,
+    wq: Matrix,
+    wk: Matrix,
+    wv: Matrix,
+    wo: Matrix,
+    /// qwen2 only.
+    bias: Option<[Vec<f32>; 3]>,
+    ffn_norm: Vec<f32>,
+    w_gate: Matrix,
+    w_up: Matrix,
+    w_down: Matrix,
+}
+
+/// One row of a batch: a token of sequence `seq` (an index into the caches passed to
+/// [`Model::forward`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Row {
+    pub seq: usize,
+    pub token: u32,
+}
+
+/// Where a row of the running batch sits: its sequence and position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RowInfo {
+    pub seq: usize,
+    pub pos: usize,
+}
+
+/// Sees the hidden states (`rows × hidden`, row-major) after decoder block `layer`, and
+/// may change them: the memory module's write (reading the prompt's states) and gated read
+/// (adding to the plan tokens' states) go here. `()` is the hook that does nothing.
+pub trait BlockHook: Send {
+    fn after_block(&mut self, layer: usize, rows: &[RowInfo], hidden: &mut [f32]);
+}
+
+impl BlockHook for () {
+    fn after_block(&mut self, _: usize, _: &[RowInfo], _: &mut [f32]) {}
+}
+
+/// Every activation buffer of a forward pass, allocated once for up to `max_rows` rows of
+/// up to `max_seqs` sequences.
+pub struct Scratch {
+    max_rows: usize,
+    max_seqs: usize,
+    rows: Vec<RowInfo>,
+    /// Last row of each sequence in the batch.
+    last: Vec<usize>,
+    /// Next position of each sequence while the batch is placed.
+    next: Vec<usize>,
+    x: Vec<f32>,
+    xb: Vec<f32>,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    att: Vec<f32>,
+    gate: Vec<f32>,
+    up: Vec<f32>,
+    act: Vec<ActBlock>,
+    rope: Vec<f32>,
+    logits: Vec<f32>,
+}
+
+impl Scratch {
+    pub fn max_rows(&self) -> usize {
+        self.max_rows
+    }
+
+    /// The logits of the last forward pass, `vocab` per sequence.
+    pub fn logits(&self) -> &[f32] {
+        &self.logits
+    }
+}
+
+/// A llama/qwen2 decoder over a mapped GGUF.
+pub struct Model {
+    cfg: Config,
+    mmap: Arc<Mmap>,
+    embed: Matrix,
+    output: Matrix,
+    output_norm: Vec<f32>,
+    layers: Vec<Layer>,
+    /// Inverse rotary frequencies, `head_dim / 2`.
+    inv_freq: Vec<f32>,
+    kernels: Kernels,
+    pool: rayon::ThreadPool,
+}
+
+impl Model {
+    /// Loads the decoder of `gguf`, running on `threads` threads with the fastest kernels
+    /// the CPU supports.
+    pub fn load(gguf: &GgufFile, threads: usize) -> Result<Self, ModelError> {
+        Self::load_with(gguf, threads, Kernels::detect())
+    }
+
+    /// As [`Model::load`], with chosen kernels (the scalar ones, to compare).
+    pub fn load_with(
+        gguf: &GgufFile,
+        threads: usize,
+        kernels: Kernels,
+    ) -> Result<Self, ModelError> {
+        let cfg = Config::read(gguf)?;
+        let l = Loader { g: gguf };
+        let (d, hd) = (cfg.hidden, cfg.head_dim);
+        let embed = l.matrix("token_embd.weight", cfg.vocab, d)?;
+        let output = match l.info("output.weight") {
+            Some(_) => l.matrix("output.weight", cfg.vocab, d)?,
+            None => embed.clone(),
+        };
+        let mut layers = Vec::with_capacity(cfg.layers);
+        for i in 0..cfg.layers {
+            let n = |s: &str| format!("blk.{i}.{s}");
+            let bias = if cfg.arch == "qwen2" {
+                Some([
+                    l.vector(&n("attn_q.bias"), cfg.q_dim())?,
+                    l.vector(&n("attn_k.bias"), cfg.kv_dim())?,
+                    l.vector(&n("attn_v.bias"), cfg.kv_dim())?,
+                ])
+            } else {
+                None
+            };
+            layers.push(Layer {
+                attn_norm: l.vector(&n("attn_norm.weight"), d)?,
+                wq: l.matrix(&n("attn_q.weight"), cfg.q_dim(), d)?,
+                wk: l.matrix(&n("attn_k.weight"), cfg.kv_dim(), d)?,
+                wv: l.matrix(&n("attn_v.weight"), cfg.kv_dim(), d)?,
+                wo: l.matrix(&n("attn_output.weight"), d, cfg.q_dim())?,
+                bias,
+                ffn_norm: l.vector(&n("ffn_norm.weight"), d)?,
+                w_gate: l.matrix(&n("ffn_gate.weight"), cfg.ffn, d)?,
+                w_up: l.matrix(&n("ffn_up.weight"), cfg.ffn, d)?,
+                w_down: l.matrix(&n("ffn_down.weight"), d, cfg.ffn)?,
+            });
+        }
+        // Llama-3 style frequency scaling ships its per-dimension factors as a tensor.
+        let factors = match l.info("rope_freqs.weight") {
+            Some(_) => Some(l.vector("rope_freqs.weight", hd / 2)?),
+            None => None,
+        };
+        let inv_freq = (0..hd / 2)
+            .map(|i| {
+                let f = cfg.rope_base.powf(-((2 * i) as f32) / hd as f32);
+                factors.as_ref().map_or(f, |fs| f / fs[i])
+            })
+            .collect();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.max(1))
+            .build()
+            .map_err(|e| ModelError::Threads(e.to_string()))?;
+        Ok(Self {
+            output_norm: l.vector("output_norm.weight", d)?,
+            cfg,
+            mmap: gguf.mmap().clone(),
+            embed,
+            output,
+            layers,
+            inv_freq,
+            kernels,
+            pool,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    pub fn kernels(&self) -> &Kernels {
+        &self.kernels
+    }
+
+    /// Scratch buffers for batches of up to `max_rows` rows over up to `max_seqs` sequences.
+    pub fn scratch(&self, max_rows: usize, max_seqs: usize) -> Scratch {
+        let c = &self.cfg;
+        let (r, widest) = (max_rows.max(1), c.hidden.max(c.q_dim()).max(c.ffn));
+        Scratch {
+            max_rows: r,
+            max_seqs: max_seqs.max(1),
+            rows: Vec::with_capacity(r),
+            last: Vec::with_capacity(max_seqs.max(1)),
+            next: Vec::with_capacity(max_seqs.max(1)),
+            x: vec![0.0; r * c.hidden],
+            xb: vec![0.0; r * c.hidden.max(c.q_dim())],
+            q: vec![0.0; r * c.q_dim()],
+            k: vec![0.0; r * c.kv_dim()],
+            v: vec![0.0; r * c.kv_dim()],
+            att: vec![0.0; r * c.q_dim()],
+            gate: vec![0.0; r * c.ffn],
+            up: vec![0.0; r * c.ffn],
+            act: vec![ActBlock::default(); r * widest / BLOCK],
+            rope: vec![0.0; r * c.head_dim],
+            logits: Vec::with_capacity(max_seqs.max(1) * c.vocab),
+        }
+    }
+
+    fn bytes(&self, m: &Matrix) -> &[u8] {
+        &self.mmap[m.range.clone()]
+    }
+
+    /// `out (rows × m.rows) = x (rows × m.cols, quantized in act) · mᵀ`.
+    fn matmul(&self, m: &Matrix, rows: usize, act: &[ActBlock], out: &mut [f32]) {
+        let kb = m.cols / BLOCK;
+        quant::matmul(
+            &self.kernels,
+            m.ty,
+            self.bytes(m),
+            (rows, m.rows, m.cols),
+            &act[..rows * kb],
+            &mut out[..rows * m.rows],
+        );
+    }
+
+    /// Runs `batch` through the decoder, appending each row's keys and values to the
+    /// cache of its sequence (`caches[row.seq]`; rows of one sequence in order). Every
+    /// cache must receive at least one row. If `logits`, `scratch.logits()` then holds the
+    /// next-token logits after the last row of each sequence, in cache order.
+    pub fn forward(
+        &self,
+        scratch: &mut Scratch,
+        batch: &[Row],
+        caches: &mut [&mut KvCache],
+        hook: &mut dyn BlockHook,
+        logits: bool,
+    ) -> Result<(), ModelError> {
+        let (n, seqs) = (batch.len(), caches.len());
+        if n > scratch.max_rows || seqs > scratch.max_seqs {
+            return Err(ModelError::BatchTooLarge {
+                rows: n,
+                seqs,
+                max_rows: scratch.max_rows,
+                max_seqs: scratch.max_seqs,
+            });
+        }
+        self.place_rows(scratch, batch, caches)?;
+        self.pool
+            .install(|| self.run(scratch, caches, hook, logits));
+        Ok(())
+    }
+
+    /// Checks the batch, reserves its positions in the caches and fills `scratch.rows`,
+    /// `scratch.last` and the embeddings in `scratch.x`.
+    fn place_rows(
+        &self,
+        s: &mut Scratch,
+        batch: &[Row],
+        caches: &mut [&mut KvCache],
+    ) -> Result<(), ModelError> {
+        let c = &self.cfg;
+        for r in batch {
+            if r.token as usize >= c.vocab {
+                return Err(ModelError::Token {
+                    token: r.token,
+                    vocab: c.vocab,
+                });
+            }
+            if r.seq >= caches.len() {
+                return Err(ModelError::Batch(format!(
+                    "row of sequence {} but only {} caches",
+                    r.seq,
+                    caches.len()
+                )));
+            }
+        }
+        s.last.clear();
+        for (seq, cache) in caches.iter().enumerate() {
+            let count = batch.iter().filter(|r| r.seq == seq).count();
+            let last = batch.iter().rposition(|r| r.seq == seq);
+            let Some(last) = last else {
+                return Err(ModelError::Batch(format!("sequence {seq} has no row")));
+            };
+            if cache.kv_dim() != c.kv_dim() {
+                return Err(ModelError::Batch(format!(
+                    "cache {seq} belongs to another model"
+                )));
+            }
+            if count > cache.remaining() {
+                return Err(ModelError::CacheFull {
+                    seq,
+                    need: count,
+                    left: cache.remaining(),
+                });
+            }
+            s.last.push(last);
+        }
+        s.rows.clear();
+        s.next.clear();
+        for (seq, cache) in caches.iter_mut().enumerate() {
+            let count = batch.iter().filter(|r| r.seq == seq).count();
+            let toks = batch.iter().filter(|r| r.seq == seq).map(|r| r.token);
+            // Capacity was checked above.
+            s.next.push(cache.append(toks, count).unwrap_or(0));
+        }
+        for (i, r) in batch.iter().enumerate() {
+            s.rows.push(RowInfo {
+                seq: r.seq,
+                pos: s.next[r.seq],
+            });
+            s.next[r.seq] += 1;
+            let row = &mut s.x[i * c.hidden..(i + 1) * c.hidden];
+            let rb = self.embed.ty.row_bytes(c.hidden);
+            let at = r.token as usize * rb;
+            quant::dequantize_row(self.embed.ty, &self.bytes(&self.embed)[at..at + rb], row);
+        }
+        Ok(())
+    }
+
+    fn run(
+        &self,
+        s: &mut Scratch,
+        caches: &mut [&mut KvCache],
+        hook: &mut dyn BlockHook,
+        logits: bool,
+    ) {
+        let c = &self.cfg;
+        let (n, d, hd) = (s.rows.len(), c.hidden, c.head_dim);
+        let (qd, kvd) = (c.q_dim(), c.kv_dim());
+        // Rotary tables of each row: cos in the first half, sin in the second.
+        for (r, info) in s.rows.iter().enumerate() {
+            let t = &mut s.rope[r * hd..(r + 1) * hd];
+            let (cos, sin) = t.split_at_mut(hd / 2);
+            for (i, f) in self.inv_freq.iter().enumerate() {
+                let (sn, cs) = (info.pos as f32 * f).sin_cos();
+                cos[i] = cs;
+                sin[i] = sn;
+            }
+        }
+        for (li, layer) in self.layers.iter().enumerate() {
+            // Attention.
+            rms_norm_rows(
+                &s.x[..n * d],
+                &layer.attn_norm,
+                c.rms_eps,
+                &mut s.xb[..n * d],
+            );
+            quant::quantize_act(&s.xb[..n * d], &mut s.act[..n * d / BLOCK]);
+            self.matmul(&layer.wq, n, &s.act, &mut s.q);
+            self.matmul(&layer.wk, n, &s.act, &mut s.k);
+            self.matmul(&layer.wv, n, &s.act, &mut s.v);
+            if let Some([bq, bk, bv]) = &layer.bias {
+                add_rows(&mut s.q[..n * qd], bq);
+                add_rows(&mut s.k[..n * kvd], bk);
+                add_rows(&mut s.v[..n * kvd], bv);
+            }
+            for r in 0..n {
+                let t = &s.rope[r * hd..(r + 1) * hd];
+                rope(&mut s.q[r * qd..(r + 1) * qd], t, c.rope_style);
+                rope(&mut s.k[r * kvd..(r + 1) * kvd], t, c.rope_style);
+                let info = s.rows[r];
+                let (kc, vc) = caches[info.seq].slot_mut(li, info.pos);
+                kc.copy_from_slice(&s.k[r * kvd..(r + 1) * kvd]);
+                vc.copy_from_slice(&s.v[r * kvd..(r + 1) * kvd]);
+            }
+            self.attention(li, s, caches);
+            quant::quantize_act(&s.att[..n * qd], &mut s.act[..n * qd / BLOCK]);
+            self.matmul(&layer.wo, n, &s.act, &mut s.xb);
+            add(&mut s.x[..n * d], &s.xb[..n * d]);
+            // Feed-forward (SwiGLU).
+            rms_norm_rows(
+                &s.x[..n * d],
+                &layer.ffn_norm,
+                c.rms_eps,
+                &mut s.xb[..n * d],
+            );
+            quant::quantize_act(&s.xb[..n * d], &mut s.act[..n * d / BLOCK]);
+            self.matmul(&layer.w_gate, n, &s.act, &mut s.gate);
+            self.matmul(&layer.w_up, n, &s.act, &mut s.up);
+            for (g, u) in s.gate[..n * c.ffn].iter_mut().zip(&s.up) {
+                *g = *g / (1.0 + (-*g).exp()) * u;
+            }
+            quant::quantize_act(&s.gate[..n * c.ffn], &mut s.act[..n * c.ffn / BLOCK]);
+            self.matmul(&layer.w_down, n, &s.act, &mut s.xb);
+            add(&mut s.x[..n * d], &s.xb[..n * d]);
+            hook.after_block(li, &s.rows, &mut s.x[..n * d]);
+        }
+        s.logits.clear();
+        if !logits {
+            return;
+        }
+        let m = s.last.len();
+        for (j, &r) in s.last.iter().enumerate() {
+            rms_norm_rows(
+                &s.x[r * d..(r + 1) * d],
+                &self.output_norm,
+                c.rms_eps,
+                &mut s.xb[j * d..(j + 1) * d],
+            );
+        }
+        quant::quantize_act(&s.xb[..m * d], &mut s.act[..m * d / BLOCK]);
+        s.logits.resize(m * c.vocab, 0.0);
+        self.matmul(&self.output, m, &s.act, &mut s.logits);
+    }
+
+    /// Causal grouped-query attention of every row over its cache, with a one-pass
+    /// (online) softmax so that no score buffer is needed.
+    fn attention(&self, layer: usize, s: &mut Scratch, caches: &[&mut KvCache]) {
+        let c = &self.cfg;
+        let (hd, qd, heads) = (c.head_dim, c.q_dim(), c.heads);
+        let group = c.heads / c.kv_heads;
+        let kvd = c.kv_dim();
+        let scale = 1.0 / (hd as f32).sqrt();
+        let (rows, q) = (&s.rows, &s.q);
+        let n = rows.len();
+        s.att[..n * qd]
+            .par_chunks_mut(hd)
+            .enumerate()
+            .for_each(|(i, out)| {
+                let (r, h) = (i / heads, i % heads);
+                let info = rows[r];
+                let q = &q[r * qd + h * hd..r * qd + (h + 1) * hd];
+                let g = (h / group) * hd;
+                let mut acc = [0f32; MAX_HEAD_DIM];
+                let acc = &mut acc[..hd];
+                let (mut max, mut sum) = (f32::NEG_INFINITY, 0f32);
+                for (ks, vs) in caches[info.seq].segments(layer, info.pos + 1) {
+                    for (k, v) in ks.chunks_exact(kvd).zip(vs.chunks_exact(kvd)) {
+                        let score = dot(q, &k[g..g + hd]) * scale;
+                        if score > max {
+                            let shrink = (max - score).exp();
+                            sum *= shrink;
+                            acc.iter_mut().for_each(|a| *a *= shrink);
+                            max = score;
+                        }
+                        let w = (score - max).exp();
+                        sum += w;
+                        for (a, &x) in acc.iter_mut().zip(&v[g..g + hd]) {
+                            *a += w * x;
+                        }
+                    }
+                }
+                for (o, a) in out.iter_mut().zip(acc.iter()) {
+                    *o = a / sum;
+                }
+            });
+    }
+}
+
+/// Reads tensors of a GGUF, checking names, shapes and types.
+struct Loader<'a> {
+    g: &'a GgufFile,
+}
+
+impl Loader<'_> {
+    fn path(&self) -> String {
+        self.g.path().display().to_string()
+    }
+
+    fn info(&self, name: &str) -> Option<&TensorInfo> {
+        self.g.content().tensor_infos.get(name)
+    }
+
+    fn get(&self, name: &str, want: &[usize]) -> Result<(&TensorInfo, Range<usize>), ModelError> {
+        let info = self.info(name).ok_or_else(|| ModelError::MissingTensor {
+            path: self.path(),
+            name: name.to_owned(),
+        })?;
+        if info.shape.dims() != want {
+            return Err(ModelError::Shape {
+                path: self.path(),
+                name: name.to_owned(),
+                got: info.shape.dims().to_vec(),
+                want: want.to_vec(),
+            });
+        }
+        // `GgufFile::open` checked every range.
+        let range = self
+            .g
+            .tensor_range(info)
+            .ok_or_else(|| ModelError::MissingTensor {
+                path: self.path(),
+                name: name.to_owned(),
+            })?;
+        Ok((info, range))
+    }
+
+    fn matrix(&self, name: &str, rows: usize, cols: usize) -> Result<Matrix, ModelError> {
+        let (info, range) = self.get(name, &[rows, cols])?;
+        let ty = WeightType::from_ggml(info.ggml_dtype).ok_or_else(|| ModelError::TensorType {
+            path: self.path(),
+            name: name.to_owned(),
+            dtype: info.ggml_dtype,
+        })?;
+        Ok(Matrix {
+            ty,
+            range,
+            rows,
+            cols,
+        })
+    }
+
+    /// A small F32 vector, copied (norm weights, biases: a few KB each).
+    fn vector(&self, name: &str, len: usize) -> Result<Vec<f32>, ModelError> {
+        let (info, range) = self.get(name, &[len])?;
+        if info.ggml_dtype != GgmlDType::F32 {
+            return Err(ModelError::TensorType {
+                path: self.path(),
+                name: name.to_owned(),
+                dtype: info.ggml_dtype,
+            });
+        }
+        Ok(self.g.mmap()[range]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
+    }
+}
+
+/// Σ a·b with eight independent accumulators, so that the compiler vectorizes it.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for j in 0..8 {
+            acc[j] += x[j] * y[j];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// RMS norm of each row of `x` (rows of `w.len()`), times `w`, into `out`.
+fn rms_norm_rows(x: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
+    let d = w.len();
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let ms = dot(xr, xr) / d as f32;
+        let inv = 1.0 / (ms + eps).sqrt();
+        for ((o, &v), &g) in or.iter_mut().zip(xr).zip(w) {
+            *o = v * inv * g;
+        }
+    }
+}
+
+fn add(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
+    }
+}
+
+/// Adds `bias` to every row of `x`.
+fn add_rows(x: &mut [f32], bias: &[f32]) {
+    for row in x.chunks_exact_mut(bias.len()) {
+        add(row, bias);
+    }
+}
+
+/// Rotates every head of `x` (heads × head_dim) by the row's table (cos | sin).
+fn rope(x: &mut [f32], table: &[f32], style: RopeStyle) {
+    let half = table.len() / 2;
+    let (cos, sin) = table.split_at(half);
+    for head in x.chunks_exact_mut(2 * half) {
+        for i in 0..half {
+            let (a, b) = match style {
+                RopeStyle::Interleaved => (2 * i, 2 * i + 1),
+                RopeStyle::Halves => (i, i + half),
+            };
+            let (x0, x1) = (head[a], head[b]);
+            head[a] = x0 * cos[i] - x1 * sin[i];
+            head[b] = x0 * sin[i] + x1 * cos[i];
+        }
+    }
+}

@@ -1,0 +1,362 @@
+//! Quantized weight matrices used in place from the GGUF mapping, and the CPU kernels that
+//! multiply them with activations.
+//!
+//! Every supported weight type (Q4_0, Q4_1, Q8_0, the GGML block formats) is multiplied
+//! with activations quantized to 8 bits per block of 32 ([`ActBlock`]), as llama.cpp does:
+//! the inner products are exact integer sums, only the per-block scales are floats.
+//! [`Kernels`] picks the fastest implementation the CPU supports once (AVX2 on x86-64,
+//! NEON on aarch64, portable scalar code elsewhere); `scalar` is the reference the SIMD
+//! kernels are tested against.
+
+pub mod mapped;
+pub mod scalar;
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "aarch64")]
+mod neon;
+
+use candle_core::quantized::GgmlDType;
+use rayon::prelude::*;
+
+/// Elements per quantization block, for every supported type.
+pub const BLOCK: usize = 32;
+
+/// A GGML weight type our kernels multiply without dequantizing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightType {
+    /// `{d: f16, qs: [u8; 16]}`: w = d · (q − 8), q a nibble.
+    Q4_0,
+    /// `{d: f16, m: f16, qs: [u8; 16]}`: w = d · q + m, q a nibble.
+    Q4_1,
+    /// `{d: f16, qs: [i8; 32]}`: w = d · q.
+    Q8_0,
+}
+
+impl WeightType {
+    pub fn from_ggml(dtype: GgmlDType) -> Option<Self> {
+        match dtype {
+            GgmlDType::Q4_0 => Some(Self::Q4_0),
+            GgmlDType::Q4_1 => Some(Self::Q4_1),
+            GgmlDType::Q8_0 => Some(Self::Q8_0),
+            _ => None,
+        }
+    }
+
+    pub fn ggml(self) -> GgmlDType {
+        match self {
+            Self::Q4_0 => GgmlDType::Q4_0,
+            Self::Q4_1 => GgmlDType::Q4_1,
+            Self::Q8_0 => GgmlDType::Q8_0,
+        }
+    }
+
+    /// Bytes of one block of 32 weights.
+    pub const fn block_bytes(self) -> usize {
+        match self {
+            Self::Q4_0 => 18,
+            Self::Q4_1 => 20,
+            Self::Q8_0 => 34,
+        }
+    }
+
+    /// Bytes of one row of `cols` weights (`cols` a multiple of [`BLOCK`]).
+    pub const fn row_bytes(self, cols: usize) -> usize {
+        cols / BLOCK * self.block_bytes()
+    }
+}
+
+/// 32 activations quantized to 8 bits: x ≈ d · qs, and `s` = d · Σ qs, which folds the
+/// offset of Q4_0 / Q4_1 weights into one multiply per block.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[repr(C, align(8))]
+pub struct ActBlock {
+    pub d: f32,
+    pub s: f32,
+    pub qs: [i8; BLOCK],
+}
+
+/// Quantizes `x` (a multiple of 32 long) into `out` (`x.len() / 32` blocks).
+pub fn quantize_act(x: &[f32], out: &mut [ActBlock]) {
+    debug_assert_eq!(x.len(), out.len() * BLOCK);
+    for (xs, b) in x.chunks_exact(BLOCK).zip(out.iter_mut()) {
+        let amax = xs.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let d = amax / 127.0;
+        let id = if d > 0.0 { 1.0 / d } else { 0.0 };
+        let mut sum = 0i32;
+        for (q, &v) in b.qs.iter_mut().zip(xs) {
+            let r = (v * id).round() as i8;
+            *q = r;
+            sum += r as i32;
+        }
+        b.d = d;
+        b.s = d * sum as f32;
+    }
+}
+
+/// The dot product of one weight row (raw block bytes) with one quantized activation row.
+pub type DotFn = fn(&[u8], &[ActBlock]) -> f32;
+
+/// The instruction set a [`Kernels`] uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Isa {
+    Scalar,
+    Avx2,
+    Neon,
+}
+
+/// The dot-product kernels chosen for this CPU, one per weight type.
+#[derive(Clone, Copy)]
+pub struct Kernels {
+    isa: Isa,
+    q4_0: DotFn,
+    q4_1: DotFn,
+    q8_0: DotFn,
+}
+
+impl Kernels {
+    /// The fastest kernels this CPU runs.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(k) = avx2::kernels() {
+            return k;
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Some(k) = neon::kernels() {
+            return k;
+        }
+        Self::scalar()
+    }
+
+    /// The portable reference kernels.
+    pub fn scalar() -> Self {
+        Self {
+            isa: Isa::Scalar,
+            q4_0: scalar::dot_q4_0,
+            q4_1: scalar::dot_q4_1,
+            q8_0: scalar::dot_q8_0,
+        }
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    pub fn dot(&self, ty: WeightType) -> DotFn {
+        match ty {
+            WeightType::Q4_0 => self.q4_0,
+            WeightType::Q4_1 => self.q4_1,
+            WeightType::Q8_0 => self.q8_0,
+        }
+    }
+}
+
+/// Activation rows handled together against one slice of weight rows, so that the weights
+/// are read from cache, not memory, for every row but the first.
+const ROW_TILE: usize = 8;
+/// Weight rows per task in the single-row (decode) case.
+const COL_TILE: usize = 64;
+
+/// `out[m][n] = Σ_k w[n][k] · x[m][k]` for a weight matrix of `n` rows × `k` columns stored
+/// as `ty` blocks in `w`, and `m` activation rows of `k / 32` blocks each in `x`.
+/// Runs on the current rayon pool.
+pub fn matmul(
+    kernels: &Kernels,
+    ty: WeightType,
+    w: &[u8],
+    (m, n, k): (usize, usize, usize),
+    x: &[ActBlock],
+    out: &mut [f32],
+) {
+    let row_bytes = ty.row_bytes(k);
+    let kb = k / BLOCK;
+    debug_assert_eq!(w.len(), n * row_bytes);
+    debug_assert_eq!(x.len(), m * kb);
+    debug_assert_eq!(out.len(), m * n);
+    let dot = kernels.dot(ty);
+    if m == 1 {
+        // Decode: split the weight rows between the threads.
+        out.par_chunks_mut(COL_TILE).enumerate().for_each(|(t, o)| {
+            let n0 = t * COL_TILE;
+            for (j, v) in o.iter_mut().enumerate() {
+                let row = &w[(n0 + j) * row_bytes..(n0 + j + 1) * row_bytes];
+                *v = dot(row, x);
+            }
+        });
+        return;
+    }
+    // Prefill: each task takes a tile of activation rows and walks all weight rows in
+    // slices that stay in L1 while the tile's rows are multiplied with them.
+    out.par_chunks_mut(ROW_TILE * n)
+        .zip(x.par_chunks(ROW_TILE * kb))
+        .for_each(|(o, xt)| {
+            let rows = xt.len() / kb;
+            for n0 in (0..n).step_by(COL_TILE) {
+                let n1 = (n0 + COL_TILE).min(n);
+                for r in 0..rows {
+                    let xr = &xt[r * kb..(r + 1) * kb];
+                    let or = &mut o[r * n..(r + 1) * n];
+                    for j in n0..n1 {
+                        or[j] = dot(&w[j * row_bytes..(j + 1) * row_bytes], xr);
+                    }
+                }
+            }
+        });
+}
+
+/// Dequantizes one row of `ty` blocks into `out`.
+pub fn dequantize_row(ty: WeightType, row: &[u8], out: &mut [f32]) {
+    match ty {
+        WeightType::Q4_0 => scalar::dequantize_q4_0(row, out),
+        WeightType::Q4_1 => scalar::dequantize_q4_1(row, out),
+        WeightType::Q8_0 => scalar::dequantize_q8_0(row, out),
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A deterministic pseudo-random generator, so that failures reproduce.
+    pub struct Lcg(pub u64);
+    impl Lcg {
+        pub fn next_u32(&mut self) -> u32 {
+            self.0 = self
+                .0
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (self.0 >> 33) as u32
+        }
+        pub fn f32(&mut self) -> f32 {
+            self.next_u32() as f32 / (1u64 << 31) as f32 - 1.0
+        }
+        pub fn bytes(&mut self, n: usize) -> Vec<u8> {
+            (0..n).map(|_| self.next_u32() as u8).collect()
+        }
+    }
+
+    /// Random weight blocks with finite, moderate f16 scales.
+    pub fn random_row(rng: &mut Lcg, ty: WeightType, cols: usize) -> Vec<u8> {
+        let mut row = rng.bytes(ty.row_bytes(cols));
+        for b in row.chunks_exact_mut(ty.block_bytes()) {
+            let d = half::f16::from_f32(rng.f32() * 0.1).to_le_bytes();
+            b[..2].copy_from_slice(&d);
+            if ty == WeightType::Q4_1 {
+                let m = half::f16::from_f32(rng.f32() * 0.1).to_le_bytes();
+                b[2..4].copy_from_slice(&m);
+            }
+        }
+        row
+    }
+
+    pub fn random_act(rng: &mut Lcg, cols: usize) -> Vec<ActBlock> {
+        let x: Vec<f32> = (0..cols).map(|_| rng.f32() * 3.0).collect();
+        let mut a = vec![ActBlock::default(); cols / BLOCK];
+        quantize_act(&x, &mut a);
+        a
+    }
+
+    #[test]
+    fn activation_quantization_is_within_half_a_step() {
+        let mut rng = Lcg(7);
+        let x: Vec<f32> = (0..256).map(|_| rng.f32() * 5.0).collect();
+        let mut a = vec![ActBlock::default(); 8];
+        quantize_act(&x, &mut a);
+        for (xs, b) in x.chunks_exact(BLOCK).zip(&a) {
+            let sum: i32 = b.qs.iter().map(|&q| q as i32).sum();
+            assert_eq!(b.s, b.d * sum as f32);
+            for (&v, &q) in xs.iter().zip(&b.qs) {
+                assert!((v - b.d * q as f32).abs() <= b.d * 0.5 + 1e-6);
+            }
+        }
+        let mut z = [ActBlock::default()];
+        quantize_act(&[0.0; 32], &mut z);
+        assert_eq!(z[0].d, 0.0);
+        assert_eq!(z[0].qs, [0; 32]);
+    }
+
+    /// The scalar kernels equal the dequantized weights times the dequantized activations.
+    #[test]
+    fn scalar_kernels_match_dequantized_product() {
+        let mut rng = Lcg(11);
+        for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+            let cols = 576;
+            let row = random_row(&mut rng, ty, cols);
+            let act = random_act(&mut rng, cols);
+            let mut w = vec![0f32; cols];
+            dequantize_row(ty, &row, &mut w);
+            let x: Vec<f32> = act
+                .iter()
+                .flat_map(|b| b.qs.iter().map(move |&q| b.d * q as f32))
+                .collect();
+            let want: f64 = w.iter().zip(&x).map(|(a, b)| *a as f64 * *b as f64).sum();
+            let scale: f64 = w.iter().zip(&x).map(|(a, b)| (*a * *b).abs() as f64).sum();
+            let got = Kernels::scalar().dot(ty)(&row, &act) as f64;
+            assert!(
+                (got - want).abs() <= 1e-5 * scale,
+                "{ty:?}: {got} vs {want}"
+            );
+        }
+    }
+
+    /// The detected (SIMD) kernels equal the scalar reference within 1e-5 of Σ|w·x|: the
+    /// integer sums are exact, only the order of the float accumulation differs.
+    #[test]
+    fn detected_kernels_match_scalar_reference() {
+        let simd = Kernels::detect();
+        let reference = Kernels::scalar();
+        let mut rng = Lcg(3);
+        for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+            for cols in [32, 64, 96, 576, 1536] {
+                for _ in 0..20 {
+                    let row = random_row(&mut rng, ty, cols);
+                    let act = random_act(&mut rng, cols);
+                    let mut w = vec![0f32; cols];
+                    dequantize_row(ty, &row, &mut w);
+                    let scale: f32 = act
+                        .iter()
+                        .enumerate()
+                        .flat_map(|(i, b)| {
+                            let w = &w;
+                            b.qs.iter()
+                                .enumerate()
+                                .map(move |(j, &q)| (w[i * BLOCK + j] * b.d * q as f32).abs())
+                        })
+                        .sum::<f32>()
+                        + act.iter().map(|b| b.s.abs()).sum::<f32>();
+                    let a = simd.dot(ty)(&row, &act);
+                    let b = reference.dot(ty)(&row, &act);
+                    assert!(
+                        (a - b).abs() <= 1e-5 * scale.max(1e-3),
+                        "{:?} {ty:?} cols {cols}: {a} vs {b}",
+                        simd.isa()
+                    );
+                }
+            }
+        }
+    }
+
+    /// The tiled, threaded matmul gives exactly the dot of each (row, weight row) pair, for
+    /// single rows (decode) and tiles with a ragged end (prefill).
+    #[test]
+    fn matmul_equals_rowwise_dots() {
+        let kernels = Kernels::detect();
+        let mut rng = Lcg(5);
+        let (n, k) = (130, 96);
+        for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+            let w: Vec<u8> = (0..n).flat_map(|_| random_row(&mut rng, ty, k)).collect();
+            for m in [1, 3, 8, 19] {
+                let x: Vec<ActBlock> = (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
+                let mut out = vec![0f32; m * n];
+                matmul(&kernels, ty, &w, (m, n, k), &x, &mut out);
+                let rb = ty.row_bytes(k);
+                for r in 0..m {
+                    for j in 0..n {
+                        let want = kernels.dot(ty)(&w[j * rb..(j + 1) * rb], &x[r * 3..r * 3 + 3]);
+                        assert_eq!(out[r * n + j], want);
+                    }
+                }
+            }
+        }
+    }
+}
