@@ -15,7 +15,11 @@ fn inspect(path: &std::path::Path) -> std::process::Output {
 fn summarizes_the_default_model() {
     let out = inspect(&nesypr::assets::default_gguf());
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for line in [
         "architecture:    llama",
         "layers:          30",
@@ -34,13 +38,20 @@ fn summarizes_the_default_model() {
 fn assert_clean_failure(out: &std::process::Output, expected: &str) {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains(expected), "expected {expected:?} in {stderr}");
+    assert!(
+        stderr.contains(expected),
+        "expected {expected:?} in {stderr}"
+    );
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
 #[test]
 fn rejects_a_file_that_is_not_gguf() {
-    let out = inspect(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml").as_path());
+    let out = inspect(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("Cargo.toml")
+            .as_path(),
+    );
     assert_clean_failure(&out, "not a readable GGUF file");
 }
 
@@ -52,14 +63,19 @@ fn rejects_a_missing_file() {
 
 #[test]
 fn rejects_a_truncated_gguf() {
-    let bytes = std::fs::read(nesypr::assets::default_gguf()).expect("default GGUF (run tools/setup)");
+    let bytes =
+        std::fs::read(nesypr::assets::default_gguf()).expect("default GGUF (run tools/setup)");
     let dir = tempfile::tempdir().unwrap();
     // Cut inside the tensor data, and inside the header: both must fail cleanly.
     for (name, len) in [("data.gguf", bytes.len() / 2), ("header.gguf", 4096)] {
         let path = dir.path().join(name);
         std::fs::write(&path, &bytes[..len]).unwrap();
         let out = inspect(&path);
-        let expected = if len > 1 << 20 { "truncated GGUF" } else { "not a readable GGUF file" };
+        let expected = if len > 1 << 20 {
+            "truncated GGUF"
+        } else {
+            "not a readable GGUF file"
+        };
         assert_clean_failure(&out, expected);
     }
 }

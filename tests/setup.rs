@@ -28,7 +28,11 @@ fn copy_tree(from: &Path, to: &Path) {
 fn check_accepts_fetched_assets_and_spots_corruption() {
     let assets = nesypr::assets::dir();
     let out = setup_check(&assets);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let dir = tempfile::tempdir().unwrap();
     for group in ["pddlgym", "virtualhome", "alfworld"] {
@@ -37,8 +41,11 @@ fn check_accepts_fetched_assets_and_spots_corruption() {
     // Link the large model instead of copying it: --check only reads it.
     std::fs::create_dir_all(dir.path().join("smollm2")).unwrap();
     for f in ["SmolLM2-135M-Instruct.Q4_1.gguf", ".stamp.json"] {
-        std::os::unix::fs::symlink(assets.join("smollm2").join(f), dir.path().join("smollm2").join(f))
-            .unwrap();
+        std::os::unix::fs::symlink(
+            assets.join("smollm2").join(f),
+            dir.path().join("smollm2").join(f),
+        )
+        .unwrap();
     }
     assert!(setup_check(dir.path()).status.success());
 
@@ -48,5 +55,8 @@ fn check_accepts_fetched_assets_and_spots_corruption() {
     let out = setup_check(dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(stderr.contains("minecraft_test/test_problem7.pddl is missing or corrupted"), "{stderr}");
+    assert!(
+        stderr.contains("minecraft_test/test_problem7.pddl is missing or corrupted"),
+        "{stderr}"
+    );
 }

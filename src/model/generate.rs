@@ -83,14 +83,14 @@ pub fn generate(
     }
     prefill(model, scratch, cache, prompt, block_hook)?;
     let mut out = Vec::with_capacity(stop.max_tokens);
+    if stop.max_tokens == 0 {
+        return Ok(Generation {
+            tokens: out,
+            stop: StopReason::MaxTokens,
+        });
+    }
     let mut logits = scratch.logits().to_vec();
     loop {
-        if out.len() == stop.max_tokens {
-            return Ok(Generation {
-                tokens: out,
-                stop: StopReason::MaxTokens,
-            });
-        }
         logits_hook(&out, &mut logits);
         let next = argmax(&logits).ok_or_else(|| ModelError::Batch("logits are all NaN".into()))?;
         if stop.tokens.contains(&next) {
@@ -100,6 +100,12 @@ pub fn generate(
             });
         }
         out.push(next);
+        if out.len() == stop.max_tokens {
+            return Ok(Generation {
+                tokens: out,
+                stop: StopReason::MaxTokens,
+            });
+        }
         if cache.remaining() == 0 {
             return Ok(Generation {
                 tokens: out,
