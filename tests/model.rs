@@ -183,6 +183,7 @@ fn simd_forward_agrees_with_scalar_forward() {
     prefill(&m, &mut s1, &mut c1, &ids, &mut ()).unwrap();
     prefill(&reference, &mut s2, &mut c2, &ids, &mut ()).unwrap();
     let (a, b) = (s1.logits(), s2.logits());
+    assert!(a.iter().chain(b).all(|v| v.is_finite()));
     let range =
         b.iter().fold(f32::MIN, |x, &y| x.max(y)) - b.iter().fold(f32::MAX, |x, &y| x.min(y));
     let diff = a.iter().zip(b).fold(0f32, |x, (p, q)| x.max((p - q).abs()));

@@ -24,6 +24,7 @@ pub const BLOCK: usize = 32;
 
 /// A GGML weight type our kernels multiply without dequantizing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
 pub enum WeightType {
     /// `{d: f16, qs: [u8; 16]}`: w = d · (q − 8), q a nibble.
     Q4_0,
@@ -97,6 +98,9 @@ pub fn quantize_act(x: &[f32], out: &mut [ActBlock]) {
 /// The dot product of one weight row (raw block bytes) with one quantized activation row.
 pub type DotFn = fn(&[u8], &[ActBlock]) -> f32;
 
+/// One weight row against four activation rows stored one after another.
+pub type Dot4Fn = fn(&[u8], &[ActBlock]) -> [f32; 4];
+
 /// The instruction set a [`Kernels`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
@@ -112,6 +116,9 @@ pub struct Kernels {
     q4_0: DotFn,
     q4_1: DotFn,
     q8_0: DotFn,
+    q4_0_x4: Dot4Fn,
+    q4_1_x4: Dot4Fn,
+    q8_0_x4: Dot4Fn,
 }
 
 impl Kernels {
@@ -135,6 +142,9 @@ impl Kernels {
             q4_0: scalar::dot_q4_0,
             q4_1: scalar::dot_q4_1,
             q8_0: scalar::dot_q8_0,
+            q4_0_x4: scalar::dot4::<{ WeightType::Q4_0 as u8 }>,
+            q4_1_x4: scalar::dot4::<{ WeightType::Q4_1 as u8 }>,
+            q8_0_x4: scalar::dot4::<{ WeightType::Q8_0 as u8 }>,
         }
     }
 
@@ -147,6 +157,14 @@ impl Kernels {
             WeightType::Q4_0 => self.q4_0,
             WeightType::Q4_1 => self.q4_1,
             WeightType::Q8_0 => self.q8_0,
+        }
+    }
+
+    pub fn dot4(&self, ty: WeightType) -> Dot4Fn {
+        match ty {
+            WeightType::Q4_0 => self.q4_0_x4,
+            WeightType::Q4_1 => self.q4_1_x4,
+            WeightType::Q8_0 => self.q8_0_x4,
         }
     }
 }
@@ -173,7 +191,7 @@ pub fn matmul(
     debug_assert_eq!(w.len(), n * row_bytes);
     debug_assert_eq!(x.len(), m * kb);
     debug_assert_eq!(out.len(), m * n);
-    let dot = kernels.dot(ty);
+    let (dot, dot4) = (kernels.dot(ty), kernels.dot4(ty));
     if m == 1 {
         // Decode: split the weight rows between the threads.
         out.par_chunks_mut(COL_TILE).enumerate().for_each(|(t, o)| {
@@ -193,11 +211,21 @@ pub fn matmul(
             let rows = xt.len() / kb;
             for n0 in (0..n).step_by(COL_TILE) {
                 let n1 = (n0 + COL_TILE).min(n);
-                for r in 0..rows {
-                    let xr = &xt[r * kb..(r + 1) * kb];
-                    let or = &mut o[r * n..(r + 1) * n];
+                let mut r = 0;
+                while r + 4 <= rows {
+                    let x4 = &xt[r * kb..(r + 4) * kb];
                     for j in n0..n1 {
-                        or[j] = dot(&w[j * row_bytes..(j + 1) * row_bytes], xr);
+                        let v = dot4(&w[j * row_bytes..(j + 1) * row_bytes], x4);
+                        for (i, v) in v.into_iter().enumerate() {
+                            o[(r + i) * n + j] = v;
+                        }
+                    }
+                    r += 4;
+                }
+                for r in r..rows {
+                    let xr = &xt[r * kb..(r + 1) * kb];
+                    for j in n0..n1 {
+                        o[r * n + j] = dot(&w[j * row_bytes..(j + 1) * row_bytes], xr);
                     }
                 }
             }
@@ -330,6 +358,27 @@ pub(crate) mod tests {
                         (a - b).abs() <= 1e-5 * scale.max(1e-3),
                         "{:?} {ty:?} cols {cols}: {a} vs {b}",
                         simd.isa()
+                    );
+                }
+            }
+        }
+    }
+
+    /// The four-row kernels give exactly the single-row results, so that a prompt gives
+    /// the same logits however it is split into batches.
+    #[test]
+    fn four_row_kernels_equal_single_rows() {
+        let mut rng = Lcg(9);
+        for kernels in [Kernels::detect(), Kernels::scalar()] {
+            for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+                let row = random_row(&mut rng, ty, 576);
+                let x: Vec<ActBlock> = (0..4).flat_map(|_| random_act(&mut rng, 576)).collect();
+                let four = kernels.dot4(ty)(&row, &x);
+                for (r, v) in four.iter().enumerate() {
+                    assert_eq!(
+                        *v,
+                        kernels.dot(ty)(&row, &x[r * 18..(r + 1) * 18]),
+                        "{ty:?} row {r}"
                     );
                 }
             }

@@ -17,7 +17,15 @@ pub fn kernels() -> Option<Kernels> {
         q4_0: dot_q4_0,
         q4_1: dot_q4_1,
         q8_0: dot_q8_0,
+        q4_0_x4: |w, x| four(dot_q4_0, w, x),
+        q4_1_x4: |w, x| four(dot_q4_1, w, x),
+        q8_0_x4: |w, x| four(dot_q8_0, w, x),
     })
+}
+
+fn four(dot: fn(&[u8], &[ActBlock]) -> f32, w: &[u8], x: &[ActBlock]) -> [f32; 4] {
+    let kb = x.len() / 4;
+    [0, 1, 2, 3].map(|r| dot(w, &x[r * kb..(r + 1) * kb]))
 }
 
 /// Σ w·a over 32 signed bytes, exact.

@@ -4,7 +4,7 @@
 //! Per block the integer sum Σ q_w · q_x is exact; the block's contribution is
 //! `d_w · d_x · Σ q_w q_x + m_w · s_x`, where Q4_0 has `m_w = −8 · d_w` and Q8_0 has none.
 
-use super::{ActBlock, BLOCK};
+use super::{ActBlock, BLOCK, WeightType};
 
 /// Reads the little-endian f16 at `b[0..2]`.
 #[inline(always)]
@@ -80,4 +80,16 @@ pub fn dequantize_q8_0(row: &[u8], out: &mut [f32]) {
             *v = d * q as i8 as f32;
         }
     }
+}
+
+/// One weight row against four activation rows: four single dots, in the same order as
+/// the SIMD kernels' rows (`TY` is a [`WeightType`] as `u8`).
+pub fn dot4<const TY: u8>(w: &[u8], x: &[ActBlock]) -> [f32; 4] {
+    let dot = match TY {
+        t if t == WeightType::Q4_0 as u8 => dot_q4_0,
+        t if t == WeightType::Q4_1 as u8 => dot_q4_1,
+        _ => dot_q8_0,
+    };
+    let kb = x.len() / 4;
+    [0, 1, 2, 3].map(|r| dot(w, &x[r * kb..(r + 1) * kb]))
 }

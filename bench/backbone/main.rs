@@ -1,0 +1,116 @@
+//! Backbone benchmark: prefill and decode tokens/s and peak RSS of `nesypr`'s decoder on a
+//! GGUF, for one prompt, thread count and number of greedy tokens. Prints one JSON line.
+//! `bench/backbone/run` runs it beside llama.cpp on the same file, prompt and threads, and
+//! records both under bench/results/.
+//!
+//! Usage: cargo bench --bench backbone -- [--model GGUF] [--prompt-file F] [--threads N]
+//!        [--tokens N] [--repeat N]
+
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use nesypr::model::generate::{Stop, generate, prefill};
+use nesypr::model::gguf::GgufFile;
+use nesypr::model::kv_cache::KvCache;
+use nesypr::model::llama::Model;
+use nesypr::model::tokenizer::Tokenizer;
+
+struct Args {
+    model: std::path::PathBuf,
+    prompt_file: std::path::PathBuf,
+    threads: usize,
+    tokens: usize,
+    repeat: usize,
+}
+
+fn args() -> Result<Args> {
+    let mut a = Args {
+        model: nesypr::assets::default_gguf(),
+        prompt_file: std::path::PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/bench/backbone/prompt.txt"
+        )),
+        threads: 2,
+        tokens: 40,
+        repeat: 3,
+    };
+    let mut it = std::env::args().skip(1);
+    while let Some(flag) = it.next() {
+        let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
+        match flag.as_str() {
+            "--model" => a.model = value()?.into(),
+            "--prompt-file" => a.prompt_file = value()?.into(),
+            "--threads" => a.threads = value()?.parse()?,
+            "--tokens" => a.tokens = value()?.parse()?,
+            "--repeat" => a.repeat = value()?.parse()?,
+            "--bench" => {}
+            other => bail!("unknown argument {other}"),
+        }
+    }
+    Ok(a)
+}
+
+/// Peak resident set of this process in bytes (Linux `VmHWM`).
+fn peak_rss() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn main() -> Result<()> {
+    let a = args()?;
+    let text = std::fs::read_to_string(&a.prompt_file)
+        .with_context(|| format!("reading {}", a.prompt_file.display()))?;
+    let gguf = GgufFile::open(&a.model)?;
+    let tokenizer = Tokenizer::from_gguf(&gguf)?;
+    let model = Model::load(&gguf, a.threads)?;
+    let ids = tokenizer.encode(&text)?;
+    let mut scratch = model.scratch(128, 1);
+    let mut cache = KvCache::new(model.config(), ids.len() + a.tokens);
+    let stop = Stop {
+        max_tokens: a.tokens,
+        tokens: Vec::new(),
+    };
+    let (mut best_prefill, mut best_decode) = (f64::MAX, f64::MAX);
+    let mut out = Vec::new();
+    for _ in 0..a.repeat.max(1) {
+        cache.clear();
+        let t0 = Instant::now();
+        prefill(&model, &mut scratch, &mut cache, &ids, &mut ())?;
+        best_prefill = best_prefill.min(t0.elapsed().as_secs_f64());
+        cache.clear();
+        // Decode time: generation minus its own prefill (measured inside the same call).
+        let mut prefilled = None;
+        let t1 = Instant::now();
+        let g = generate(
+            &model,
+            &mut scratch,
+            &mut cache,
+            &ids,
+            &stop,
+            &mut (),
+            &mut |_, _| {
+                prefilled.get_or_insert_with(Instant::now);
+            },
+        )?;
+        let end = Instant::now();
+        let p = prefilled.unwrap_or(t1);
+        // n tokens need n - 1 decode steps after the prefill gave the first.
+        best_decode = best_decode.min((end - p).as_secs_f64() / (g.tokens.len().max(2) - 1) as f64);
+        out = g.tokens;
+    }
+    println!(
+        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"prompt_tokens\":{},\"generated\":{},\"prefill_tok_s\":{:.1},\"decode_tok_s\":{:.1},\"peak_rss_mb\":{:.1},\"gguf_mb\":{:.1},\"text\":{:?}}}",
+        model.kernels().isa(),
+        a.threads,
+        ids.len(),
+        out.len(),
+        ids.len() as f64 / best_prefill,
+        1.0 / best_decode,
+        peak_rss().unwrap_or(0) as f64 / 1e6,
+        gguf.mmap().len() as f64 / 1e6,
+        tokenizer.decode(&out)?,
+    );
+    Ok(())
+}
