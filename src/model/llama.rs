@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::gguf::{GgufError, GgufFile};
 use super::kv_cache::KvCache;
-use super::quant::{self, ActBlock, BLOCK, Kernels, WeightType};
+use super::quant::{self, ActBlock, BLOCK, Kernels, Part, WeightType};
 
 /// What can go wrong when loading or running the model.
 #[derive(Debug, thiserror::Error)]
@@ -384,6 +384,29 @@ impl Model {
         );
     }
 
+    /// Several matrices of the same input (all with `cols` equal) in one fused pass.
+    fn matmul_shared<const N: usize>(
+        &self,
+        rows: usize,
+        act: &[ActBlock],
+        ms: [&Matrix; N],
+        outs: [&mut Vec<f32>; N],
+    ) {
+        let k = ms[0].cols;
+        let mut parts = ms.iter().zip(outs).map(|(m, out)| Part {
+            ty: m.ty,
+            w: self.bytes(m),
+            out: &mut out[..rows * m.rows],
+        });
+        let mut parts: [Part; N] = std::array::from_fn(|_| parts.next().expect("N parts"));
+        quant::matmul_fused(
+            &self.kernels,
+            (rows, k),
+            &act[..rows * k / BLOCK],
+            &mut parts,
+        );
+    }
+
     /// Runs `batch` through the decoder, appending each row's keys and values to the
     /// cache of its sequence (`caches[row.seq]`; rows of one sequence in order). Every
     /// cache must receive at least one row. If `logits`, `scratch.logits()` then holds the
@@ -507,9 +530,12 @@ impl Model {
                 &mut s.xb[..n * d],
             );
             quant::quantize_act(&s.xb[..n * d], &mut s.act[..n * d / BLOCK]);
-            self.matmul(&layer.wq, n, &s.act, &mut s.q);
-            self.matmul(&layer.wk, n, &s.act, &mut s.k);
-            self.matmul(&layer.wv, n, &s.act, &mut s.v);
+            self.matmul_shared(
+                n,
+                &s.act,
+                [&layer.wq, &layer.wk, &layer.wv],
+                [&mut s.q, &mut s.k, &mut s.v],
+            );
             if let Some([bq, bk, bv]) = &layer.bias {
                 add_rows(&mut s.q[..n * qd], bq);
                 add_rows(&mut s.k[..n * kvd], bk);
@@ -536,8 +562,12 @@ impl Model {
                 &mut s.xb[..n * d],
             );
             quant::quantize_act(&s.xb[..n * d], &mut s.act[..n * d / BLOCK]);
-            self.matmul(&layer.w_gate, n, &s.act, &mut s.gate);
-            self.matmul(&layer.w_up, n, &s.act, &mut s.up);
+            self.matmul_shared(
+                n,
+                &s.act,
+                [&layer.w_gate, &layer.w_up],
+                [&mut s.gate, &mut s.up],
+            );
             for (g, u) in s.gate[..n * c.ffn].iter_mut().zip(&s.up) {
                 *g = *g / (1.0 + (-*g).exp()) * u;
             }

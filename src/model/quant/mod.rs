@@ -232,6 +232,40 @@ pub fn matmul(
         });
 }
 
+/// One matrix of a [`matmul_fused`]: its type, its blocks (`out.len() / m` rows) and where
+/// its product goes.
+pub struct Part<'a> {
+    pub ty: WeightType,
+    pub w: &'a [u8],
+    pub out: &'a mut [f32],
+}
+
+/// Several matrices applied to the same activations (q, k and v; gate and up). For one row
+/// (decode) all their row slices go to the threads in one parallel pass instead of one pass
+/// per matrix; for more rows each matrix is a [`matmul`].
+pub fn matmul_fused(kernels: &Kernels, (m, k): (usize, usize), x: &[ActBlock], parts: &mut [Part]) {
+    if m > 1 {
+        for p in parts.iter_mut() {
+            let n = p.out.len() / m;
+            matmul(kernels, p.ty, p.w, (m, n, k), x, p.out);
+        }
+        return;
+    }
+    parts.par_iter_mut().for_each(|p| {
+        let (dot, row_bytes) = (kernels.dot(p.ty), p.ty.row_bytes(k));
+        let w = p.w;
+        p.out
+            .par_chunks_mut(COL_TILE)
+            .enumerate()
+            .for_each(|(t, o)| {
+                let n0 = t * COL_TILE;
+                for (j, v) in o.iter_mut().enumerate() {
+                    *v = dot(&w[(n0 + j) * row_bytes..(n0 + j + 1) * row_bytes], x);
+                }
+            });
+    });
+}
+
 /// Dequantizes one row of `ty` blocks into `out`.
 pub fn dequantize_row(ty: WeightType, row: &[u8], out: &mut [f32]) {
     match ty {
@@ -382,6 +416,40 @@ pub(crate) mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn fused_matmul_equals_separate_ones() {
+        let kernels = Kernels::detect();
+        let mut rng = Lcg(13);
+        let k = 64;
+        let w1: Vec<u8> = (0..70)
+            .flat_map(|_| random_row(&mut rng, WeightType::Q4_1, k))
+            .collect();
+        let w2: Vec<u8> = (0..9)
+            .flat_map(|_| random_row(&mut rng, WeightType::Q8_0, k))
+            .collect();
+        for m in [1, 5] {
+            let x: Vec<ActBlock> = (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
+            let (mut a1, mut a2) = (vec![0f32; m * 70], vec![0f32; m * 9]);
+            let (mut b1, mut b2) = (a1.clone(), a2.clone());
+            matmul(&kernels, WeightType::Q4_1, &w1, (m, 70, k), &x, &mut a1);
+            matmul(&kernels, WeightType::Q8_0, &w2, (m, 9, k), &x, &mut a2);
+            let mut parts = [
+                Part {
+                    ty: WeightType::Q4_1,
+                    w: &w1,
+                    out: &mut b1,
+                },
+                Part {
+                    ty: WeightType::Q8_0,
+                    w: &w2,
+                    out: &mut b2,
+                },
+            ];
+            matmul_fused(&kernels, (m, k), &x, &mut parts);
+            assert_eq!((a1, a2), (b1, b2));
         }
     }
 
