@@ -398,6 +398,21 @@ pub(crate) mod tests {
         }
     }
 
+    /// The SIMD kernels are the ones chosen where the CPU has them (NEON always on aarch64).
+    #[test]
+    fn detects_the_simd_kernels() {
+        #[cfg(target_arch = "aarch64")]
+        assert_eq!(Kernels::detect().isa(), Isa::Neon);
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2")
+            && is_x86_feature_detected!("fma")
+            && is_x86_feature_detected!("f16c")
+        {
+            assert_eq!(Kernels::detect().isa(), Isa::Avx2);
+        }
+        assert_eq!(Kernels::scalar().isa(), Isa::Scalar);
+    }
+
     /// The four-row kernels give exactly the single-row results, so that a prompt gives
     /// the same logits however it is split into batches.
     #[test]
