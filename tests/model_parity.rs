@@ -61,6 +61,7 @@ fn top_logits_equal_llama_cpp_within_tolerance() {
             );
             worst = worst.max((s.logits()[id] - logit).abs());
         }
+        eprintln!("{}: worst top-10 logit difference {worst:.4}", p["name"]);
         assert!(
             worst <= LOGIT_TOLERANCE,
             "{}: worst top-10 logit difference {worst}",
