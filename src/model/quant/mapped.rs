@@ -164,3 +164,61 @@ impl QuantizedType for MappedBlocks {
         self.range.len()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::quant::tests::{Lcg, random_row};
+    use candle_core::quantized::QMatMul;
+    use candle_core::{Device, Module, Tensor};
+    use std::io::Write;
+
+    /// A candle graph over mapped blocks gives the product of the dequantized weights
+    /// (within the 8-bit activation error), and dequantize/embedding read the mapping.
+    #[test]
+    fn candle_qmatmul_over_mapped_blocks() {
+        let (rows, cols) = (40, 64);
+        let mut rng = Lcg(21);
+        let bytes: Vec<u8> = (0..rows)
+            .flat_map(|_| random_row(&mut rng, WeightType::Q4_1, cols))
+            .collect();
+        let mut file = tempfile::tempfile().unwrap();
+        file.write_all(&[0u8; 32]).unwrap();
+        file.write_all(&bytes).unwrap();
+        // SAFETY: the temporary file is private to this test and not modified while mapped.
+        let mmap = Arc::new(unsafe { Mmap::map(&file) }.unwrap());
+        let blocks = MappedBlocks::new(mmap, 32..32 + bytes.len(), WeightType::Q4_1, cols).unwrap();
+        assert_eq!(blocks.rows(), rows);
+        let q = blocks.into_qtensor().unwrap();
+        let w = q.dequantize(&Device::Cpu).unwrap();
+        let x = Tensor::from_vec(
+            (0..3 * cols)
+                .map(|i| ((i * 7) % 11) as f32 / 5.0 - 1.0)
+                .collect::<Vec<_>>(),
+            (3, cols),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let want = x.matmul(&w.t().unwrap()).unwrap();
+        let got = QMatMul::from_qtensor(q).unwrap().forward(&x).unwrap();
+        let diff: f32 = (got - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        let scale: f32 = want.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(diff <= 0.02 * scale, "diff {diff}, scale {scale}");
+        assert!(
+            MappedBlocks::new(
+                Arc::new(unsafe { Mmap::map(&file) }.unwrap()),
+                0..7,
+                WeightType::Q4_1,
+                cols
+            )
+            .is_none()
+        );
+    }
+}
