@@ -211,14 +211,9 @@ mod tests {
             .unwrap();
         let scale: f32 = want.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
         assert!(diff <= 0.02 * scale, "diff {diff}, scale {scale}");
-        assert!(
-            MappedBlocks::new(
-                Arc::new(unsafe { Mmap::map(&file) }.unwrap()),
-                0..7,
-                WeightType::Q4_1,
-                cols
-            )
-            .is_none()
-        );
+        // A range that is not whole rows is refused.
+        // SAFETY: as above.
+        let again = Arc::new(unsafe { Mmap::map(&file) }.unwrap());
+        assert!(MappedBlocks::new(again, 0..7, WeightType::Q4_1, cols).is_none());
     }
 }
