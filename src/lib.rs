@@ -7,3 +7,4 @@
 pub mod assets;
 pub mod model;
 pub mod pddl;
+pub mod planner;

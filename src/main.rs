@@ -7,6 +7,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 use nesypr::model::gguf::{GgufFile, Summary};
 use nesypr::pddl;
+use nesypr::planner;
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +33,31 @@ enum Command {
         problem: PathBuf,
         /// One action per line: `(move a b)`, `move(a:t, b:t)` or `move a b`.
         plan: PathBuf,
+    },
+    /// Find a plan by heuristic search; print it in Fast Downward's form, then the
+    /// statistics as `;` comments. Exit codes: 0 solved, 11 proven unsolvable, 22 state
+    /// bound reached, 23 timeout (Fast Downward's), 1 error.
+    Solve {
+        domain: PathBuf,
+        problem: PathBuf,
+        /// An optimal plan: A* with LM-cut (default: GBFS, h_FF, preferred operators).
+        #[arg(long)]
+        optimal: bool,
+        /// Search engine: gbfs, wastar or astar (overrides --optimal's).
+        #[arg(long)]
+        search: Option<String>,
+        /// The weight of wastar.
+        #[arg(long, default_value_t = 5)]
+        weight: u32,
+        /// Heuristic: ff, lmcut, hmax or blind (overrides --optimal's).
+        #[arg(long)]
+        heuristic: Option<String>,
+        /// Search time limit in seconds.
+        #[arg(long)]
+        timeout: Option<f64>,
+        /// The most states the search may store (its memory bound).
+        #[arg(long, default_value_t = planner::DEFAULT_MAX_STATES)]
+        max_states: usize,
     },
 }
 
@@ -72,6 +98,54 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if !v.valid() {
                 return Ok(ExitCode::FAILURE);
             }
+        }
+        Command::Solve {
+            domain,
+            problem,
+            optimal,
+            search,
+            weight,
+            heuristic,
+            timeout,
+            max_states,
+        } => {
+            let t0 = std::time::Instant::now();
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let task = pddl::GroundTask::new(&d, &p)?;
+            let translate = t0.elapsed();
+            let mut cfg = if optimal {
+                planner::Config::optimal()
+            } else {
+                planner::Config::satisficing()
+            };
+            if let Some(name) = search {
+                cfg.engine = planner::Engine::parse(&name, weight)?;
+                cfg.preferred &= cfg.engine != planner::Engine::Astar;
+            }
+            if let Some(name) = heuristic {
+                cfg.heuristic = name.parse()?;
+                cfg.preferred &= cfg.heuristic == planner::HeuristicKind::Ff;
+            }
+            cfg.timeout = timeout
+                .map(std::time::Duration::try_from_secs_f64)
+                .transpose()
+                .map_err(|e| anyhow::anyhow!("--timeout: {e}, expected seconds >= 0"))?;
+            cfg.max_states = max_states;
+            let r = planner::search(&task, &cfg)?;
+            if r.status == planner::Status::Solved {
+                print!("{}", planner::plan_text(&task, &r.plan));
+            }
+            println!("; status: {}{}", r.status, if r.optimal { " (optimal)" } else { "" });
+            println!("{}", r.stats);
+            println!(
+                "; {} facts, {} operators; parse and ground {:.3} ms, total {:.3} ms",
+                task.facts.len(),
+                task.operators.len(),
+                translate.as_secs_f64() * 1e3,
+                t0.elapsed().as_secs_f64() * 1e3
+            );
+            return Ok(ExitCode::from(r.status.exit_code()));
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -47,6 +47,13 @@ impl State {
         self.words.copy_from_slice(&other.words);
     }
 
+    /// Overwrites `self` with raw `words` (from `words()` of a state of the same task),
+    /// so that a search can keep states packed in its own arena.
+    #[inline]
+    pub fn copy_from_words(&mut self, words: &[u64]) {
+        self.words.copy_from_slice(words);
+    }
+
     /// The ids of the facts that hold, in increasing order.
     pub fn facts(&self) -> impl Iterator<Item = u32> + '_ {
         self.words.iter().enumerate().flat_map(|(i, &w)| {
