@@ -136,7 +136,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if r.status == planner::Status::Solved {
                 print!("{}", planner::plan_text(&task, &r.plan));
             }
-            println!("; status: {}{}", r.status, if r.optimal { " (optimal)" } else { "" });
+            println!(
+                "; status: {}{}",
+                r.status,
+                if r.optimal { " (optimal)" } else { "" }
+            );
             println!("{}", r.stats);
             println!(
                 "; {} facts, {} operators; parse and ground {:.3} ms, total {:.3} ms",

@@ -23,8 +23,7 @@ const INF: u32 = u32::MAX;
 /// A state evaluator. `preferred` is cleared and receives the preferred operators (by
 /// index, ascending) when the heuristic computes them.
 pub trait Heuristic {
-    fn evaluate(&mut self, task: &GroundTask, s: &State, preferred: &mut Vec<u32>)
-    -> Option<u32>;
+    fn evaluate(&mut self, task: &GroundTask, s: &State, preferred: &mut Vec<u32>) -> Option<u32>;
     /// Whether it never overestimates (A* with it returns optimal plans).
     fn admissible(&self) -> bool;
 }
@@ -164,7 +163,11 @@ impl Exploration {
             for &p in self.rt.pre_of(f) {
                 let p = p as usize;
                 let v = &mut self.value[p];
-                *v = if additive { v.saturating_add(c) } else { (*v).max(c) };
+                *v = if additive {
+                    v.saturating_add(c)
+                } else {
+                    (*v).max(c)
+                };
                 self.unmet[p] -= 1;
                 if self.unmet[p] > 0 {
                     continue;

@@ -10,8 +10,8 @@
 
 pub mod error;
 pub mod heuristic;
-pub mod relaxed;
 pub mod registry;
+pub mod relaxed;
 pub mod search;
 pub mod successors;
 

@@ -83,7 +83,10 @@ fn necessary(c: &Cond, neg: &[u32], out: &mut Vec<u32>) {
                 fx.dedup();
                 common = Some(match common {
                     None => fx,
-                    Some(c) => c.into_iter().filter(|f| fx.binary_search(f).is_ok()).collect(),
+                    Some(c) => c
+                        .into_iter()
+                        .filter(|f| fx.binary_search(f).is_ok())
+                        .collect(),
                 });
             }
             out.extend(common.unwrap_or_default());
@@ -247,7 +250,11 @@ impl RelaxedTask {
         // What an effect makes true in the relaxation: its adds and its deletes' negations.
         let gains = |add: &[u32], del: &[u32]| -> Vec<u32> {
             let mut v = add.to_vec();
-            v.extend(del.iter().map(|&f| neg[f as usize]).filter(|&x| x != u32::MAX));
+            v.extend(
+                del.iter()
+                    .map(|&f| neg[f as usize])
+                    .filter(|&x| x != u32::MAX),
+            );
             v
         };
         for (i, o) in task.operators.iter().enumerate() {

@@ -26,8 +26,12 @@ use crate::pddl::GroundTask;
 /// Which priority the open list orders by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Engine {
-    /// Greedy best-first: `h` only.
+    /// Greedy best-first: `h` only, every generated state evaluated.
     Gbfs,
+    /// Lazy greedy best-first (Fast Downward's `lazy_greedy`, what `lama-first` runs): a
+    /// successor enters the open list with its parent's `h` and is evaluated only when
+    /// taken out, so plateaus cost one evaluation per expanded state, not per successor.
+    LazyGbfs,
     /// Weighted A*: `g + w·h` (w ≥ 1; 1 is A*).
     WeightedAstar(u32),
     /// A*: `g + h`.
@@ -35,17 +39,18 @@ pub enum Engine {
 }
 
 impl Engine {
-    /// Reads `gbfs`, `astar` or `wastar` (weighted A* with `weight`).
+    /// Reads `lazy`, `gbfs`, `astar` or `wastar` (weighted A* with `weight`).
     pub fn parse(name: &str, weight: u32) -> Result<Engine, PlannerError> {
         match name {
             "gbfs" => Ok(Engine::Gbfs),
+            "lazy" => Ok(Engine::LazyGbfs),
             "astar" => Ok(Engine::Astar),
             "wastar" if weight == 0 => Err(PlannerError::Weight),
             "wastar" => Ok(Engine::WeightedAstar(weight)),
             _ => Err(PlannerError::UnknownName {
                 what: "search engine",
                 name: name.into(),
-                known: "gbfs, wastar, astar",
+                known: "lazy, gbfs, wastar, astar",
             }),
         }
     }
@@ -69,11 +74,11 @@ pub struct Config {
 pub const DEFAULT_MAX_STATES: usize = 10_000_000;
 
 impl Config {
-    /// The fast satisficing configuration: GBFS, h_FF, preferred operators (like
-    /// Fast Downward's `lama-first` in spirit).
+    /// The fast satisficing configuration: lazy GBFS, h_FF, preferred operators (Fast
+    /// Downward's `lama-first` without its landmark heuristic).
     pub fn satisficing() -> Self {
         Config {
-            engine: Engine::Gbfs,
+            engine: Engine::LazyGbfs,
             heuristic: HeuristicKind::Ff,
             preferred: true,
             timeout: None,
@@ -203,6 +208,9 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     if cfg.engine == Engine::WeightedAstar(0) {
         return Err(PlannerError::Weight);
     }
+    if cfg.engine == Engine::LazyGbfs {
+        return Ok(lazy_gbfs(task, cfg));
+    }
     let start = Instant::now();
     let deadline = cfg.timeout.map(|t| start + t);
     let mut heur = cfg.heuristic.build(task);
@@ -217,7 +225,7 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     let mut seq = 0u64;
     let priority = |g: u32, h: u32| -> u64 {
         match cfg.engine {
-            Engine::Gbfs => h as u64,
+            Engine::Gbfs | Engine::LazyGbfs => h as u64,
             Engine::WeightedAstar(w) => g as u64 + w as u64 * h as u64,
             Engine::Astar => g as u64 + h as u64,
         }
@@ -228,21 +236,8 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     let mut state = task.init.clone();
     let mut child = task.init.clone();
 
-    let finish = |status, plan: Vec<u32>, mut stats: Stats, reg: &StateRegistry| {
-        stats.registered = reg.len();
-        stats.registry_bytes = reg.bytes();
-        stats.time = start.elapsed();
-        let cost = plan
-            .iter()
-            .map(|&o| task.operators[o as usize].cost as u64)
-            .sum();
-        Ok(SearchResult {
-            status,
-            plan,
-            cost,
-            optimal: optimal && status == Status::Solved,
-            stats,
-        })
+    let finish = |status, plan, stats, reg: &StateRegistry| {
+        Ok(result(task, status, plan, stats, reg, start, optimal))
     };
 
     let (root, _) = match reg.insert(&task.init) {
@@ -270,8 +265,7 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
         if deadline.is_some_and(|d| Instant::now() >= d) {
             return finish(Status::Timeout, vec![], stats, &reg);
         }
-        let q = if use_pref && !open[1].is_empty() && (open[0].is_empty() || turns[1] < turns[0])
-        {
+        let q = if use_pref && !open[1].is_empty() && (open[0].is_empty() || turns[1] < turns[0]) {
             1
         } else {
             0
@@ -287,13 +281,7 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
         nodes[id as usize].closed = true;
         reg.load(id, &mut state);
         if task.is_goal(&state) {
-            let mut plan = vec![];
-            let mut at = id;
-            while nodes[at as usize].parent != NONE {
-                plan.push(nodes[at as usize].op);
-                at = nodes[at as usize].parent;
-            }
-            plan.reverse();
+            let plan = trace(&nodes, id, |n| (n.parent, n.op));
             return finish(Status::Solved, plan, stats, &reg);
         }
         stats.expanded += 1;
@@ -351,6 +339,135 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
             seq += 1;
             let e = Reverse((priority(ng, ch), ch, seq, cid, ng));
             if is_pref {
+                open[1].push(e);
+            }
+            open[0].push(e);
+        }
+    }
+}
+
+/// The operators from the root to `id`, following `link` (parent, operator).
+fn trace<N>(nodes: &[N], id: StateId, link: impl Fn(&N) -> (StateId, u32)) -> Vec<u32> {
+    let mut plan = vec![];
+    let mut at = id;
+    loop {
+        let (parent, op) = link(&nodes[at as usize]);
+        if parent == NONE {
+            break;
+        }
+        plan.push(op);
+        at = parent;
+    }
+    plan.reverse();
+    plan
+}
+
+fn result(
+    task: &GroundTask,
+    status: Status,
+    plan: Vec<u32>,
+    mut stats: Stats,
+    reg: &StateRegistry,
+    start: Instant,
+    optimal: bool,
+) -> SearchResult {
+    stats.registered = reg.len();
+    stats.registry_bytes = reg.bytes();
+    stats.time = start.elapsed();
+    let cost = plan
+        .iter()
+        .map(|&o| task.operators[o as usize].cost as u64)
+        .sum();
+    SearchResult {
+        status,
+        plan,
+        cost,
+        optimal: optimal && status == Status::Solved,
+        stats,
+    }
+}
+
+/// A lazy open-list entry: parent's `h`, order, parent state (`NONE`: the root), operator.
+type LazyEntry = Reverse<(u32, u64, StateId, u32)>;
+
+/// Lazy GBFS with preferred operators and boosting, Fast Downward's `lazy_greedy`: no
+/// reopening, each state evaluated once when it is first taken out of an open list.
+fn lazy_gbfs(task: &GroundTask, cfg: &Config) -> SearchResult {
+    let start = Instant::now();
+    let deadline = cfg.timeout.map(|t| start + t);
+    let mut heur = cfg.heuristic.build(task);
+    let succ = Successors::new(task);
+    let mut reg = StateRegistry::new(task.init.words().len(), cfg.max_states.max(1));
+    // Per registered state: (parent, operator, g); every registered state is closed.
+    let mut nodes: Vec<(StateId, u32, u32)> = vec![];
+    let mut stats = Stats::default();
+    let mut open: [BinaryHeap<LazyEntry>; 2] = [BinaryHeap::new(), BinaryHeap::new()];
+    let use_pref = cfg.preferred;
+    let mut turns = [0i64; 2];
+    let mut seq = 0u64;
+    let mut best_h = u32::MAX;
+    let mut preferred = vec![];
+    let mut ops = vec![];
+    let mut parent = task.init.clone();
+    let mut state = task.init.clone();
+    open[0].push(Reverse((0, 0, NONE, NONE)));
+    let done = |status, plan, stats, reg: &StateRegistry| {
+        result(task, status, plan, stats, reg, start, false)
+    };
+    loop {
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return done(Status::Timeout, vec![], stats, &reg);
+        }
+        let q = if use_pref && !open[1].is_empty() && (open[0].is_empty() || turns[1] < turns[0]) {
+            1
+        } else {
+            0
+        };
+        let Some(Reverse((_, _, pid, op))) = open[q].pop() else {
+            return done(Status::Unsolvable, vec![], stats, &reg);
+        };
+        turns[q] += 1;
+        let g = if pid == NONE {
+            state.copy_from(&task.init);
+            0
+        } else {
+            reg.load(pid, &mut parent);
+            let o = &task.operators[op as usize];
+            o.apply_into(&parent, &mut state);
+            stats.generated += 1;
+            nodes[pid as usize].2.saturating_add(o.cost)
+        };
+        let id = match reg.insert(&state) {
+            Ok((_, false)) => continue,
+            Ok((id, true)) => id,
+            Err(_) => return done(Status::MemoryLimit, vec![], stats, &reg),
+        };
+        nodes.push((pid, op, g));
+        stats.evaluated += 1;
+        let h = heur.evaluate(task, &state, &mut preferred);
+        if pid == NONE {
+            stats.initial_h = h;
+        }
+        let Some(h) = h else {
+            stats.dead_ends += 1;
+            continue;
+        };
+        if task.is_goal(&state) {
+            let plan = trace(&nodes, id, |n| (n.0, n.1));
+            return done(Status::Solved, plan, stats, &reg);
+        }
+        if h < best_h {
+            if use_pref && best_h != u32::MAX {
+                turns[1] -= BOOST;
+            }
+            best_h = h;
+        }
+        stats.expanded += 1;
+        succ.applicable(task, &state, &mut ops);
+        for &o in &ops {
+            seq += 1;
+            let e = Reverse((h, seq, id, o));
+            if use_pref && preferred.binary_search(&o).is_ok() {
                 open[1].push(e);
             }
             open[0].push(e);

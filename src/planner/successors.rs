@@ -46,7 +46,8 @@ impl Successors {
     pub fn applicable(&self, task: &GroundTask, s: &State, out: &mut Vec<u32>) {
         out.clear();
         for f in s.facts() {
-            let ops = &self.ops[self.start[f as usize] as usize..self.start[f as usize + 1] as usize];
+            let ops =
+                &self.ops[self.start[f as usize] as usize..self.start[f as usize + 1] as usize];
             out.extend(
                 ops.iter()
                     .filter(|&&o| task.operators[o as usize].applicable(s)),
