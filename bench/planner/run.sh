@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Fast Downward (PyPI up-fast-downward==1.0.0, a benchmark baseline, never a runtime
+# dependency) against `nesypr solve` on the asset suites. Writes bench/results/planner.json
+# and bench/results/planner.md. Arguments go to run.py (e.g. `--every 5`, `--suites minecraft`).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+VENV=bench/.venv-fd
+if ! "$VENV/bin/python" -c "import up_fast_downward" 2>/dev/null; then
+    python3 -m venv "$VENV"
+    "$VENV/bin/pip" install --quiet "up-fast-downward==1.0.0"
+fi
+cargo build --release --bin nesypr
+exec "$VENV/bin/python" bench/planner/run.py "$@"
