@@ -40,10 +40,10 @@ enum Command {
     Solve {
         domain: PathBuf,
         problem: PathBuf,
-        /// An optimal plan: A* with LM-cut (default: GBFS, h_FF, preferred operators).
+        /// An optimal plan: A* with LM-cut (default: lazy GBFS, h_FF, preferred operators).
         #[arg(long)]
         optimal: bool,
-        /// Search engine: gbfs, wastar or astar (overrides --optimal's).
+        /// Search engine: lazy, gbfs (eager), wastar or astar (overrides --optimal's).
         #[arg(long)]
         search: Option<String>,
         /// The weight of wastar.

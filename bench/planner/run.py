@@ -109,7 +109,14 @@ def main():
     ap.add_argument("--every", type=int, default=1, help="take every k-th problem of a suite")
     ap.add_argument("--suites", nargs="*", default=[],
                     help="minecraft rearrangement glibrearrangement virtualhome (default: all)")
+    ap.add_argument("--render", action="store_true",
+                    help="only rewrite planner.md from the recorded planner.json")
     a = ap.parse_args()
+    out = ROOT / "bench" / "results"
+    if a.render:
+        d = json.loads((out / "planner.json").read_text())
+        (out / "planner.md").write_text(markdown(d["meta"], d["problems"]))
+        return
     meta = {
         "machine": machine(),
         "commit": git("rev-parse", "HEAD") + (" (dirty)" if git("status", "--porcelain", "--untracked-files=no") else ""),
@@ -138,7 +145,6 @@ def main():
             print(f"{name}: FD lama {r['fd_lama']['wall_s']:.2f}s ours {r['ours_gbfs']['wall_s']*1e3:.1f}ms"
                   f" | opt FD {fmt_len(fd_opt['length'])} ours {fmt_len(r['ours_optimal']['length'])}",
                   flush=True)
-    out = ROOT / "bench" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / "planner.json").write_text(json.dumps({"meta": meta, "problems": rows}, indent=1))
     (out / "planner.md").write_text(markdown(meta, rows))
@@ -149,18 +155,25 @@ def markdown(meta, rows):
              f"- machine: {meta['machine']}", f"- commit: {meta['commit']}",
              f"- date: {meta['date']}", f"- load average at start: {meta['load_average_at_start']}",
              f"- baseline: {meta['fast_downward']}", f"- command: `{meta['command']}`",
-             f"- problems: every {meta['every']}-th of each suite", "",
+             f"- problems: one in every {meta['every']} of each suite (sorted by name)", "",
              "Wall time is per subprocess, process start included; CPU is the child's user+sys.",
              "Satisficing: FD `--alias lama-first` vs `nesypr solve` (lazy GBFS, h_FF, preferred",
              "operators). Optimal: FD `astar(lmcut())` (`astar(blind())` on VirtualHome, where FD's",
              "LM-cut refuses conditional effects) vs `nesypr solve --optimal` (A*, LM-cut).", "",
-             "| suite | problems | FD lama wall s | ours wall s | ratio | CPU FD / ours s | ours slower than FD | FD opt wall s | ours opt wall s | optimal lengths equal |",
+             "| suite | problems | FD lama wall s | ours wall s | ratio | CPU FD / ours s | ours slower than FD | FD opt wall s | ours opt wall s | optimal lengths equal / FD finished |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     suites = []
     for r in rows:
         if r["suite"] not in suites:
             suites.append(r["suite"])
-    all_equal = True
+    def fd_finished(r):
+        return r["fd_optimal"]["rc"] in (0, 11, 12)
+
+    def differ(r):
+        return fd_finished(r) and r["fd_optimal"]["length"] != r["ours_optimal"]["length"]
+
+    all_equal = not any(differ(r) for r in rows)
+    unfinished = [r["problem"] for r in rows if not fd_finished(r)]
     for s in suites + ["all"]:
         rs = [r for r in rows if s == "all" or r["suite"] == s]
         fd = sum(r["fd_lama"]["wall_s"] for r in rs)
@@ -170,20 +183,22 @@ def markdown(meta, rows):
         slower = sum(1 for r in rs if r["ours_gbfs"]["wall_s"] > r["fd_lama"]["wall_s"])
         fdo = sum(r["fd_optimal"]["wall_s"] for r in rs)
         uso = sum(r["ours_optimal"]["wall_s"] for r in rs)
-        eq = sum(1 for r in rs if r["fd_optimal"]["length"] == r["ours_optimal"]["length"])
-        if s != "all" and eq != len(rs):
-            all_equal = False
+        eq = sum(1 for r in rs if fd_finished(r) and not differ(r))
+        done = sum(1 for r in rs if fd_finished(r))
         lines.append(f"| {s} | {len(rs)} | {fd:.2f} | {us:.3f} | {fd / max(us, 1e-9):.0f}x | "
-                     f"{fdc:.2f} / {usc:.3f} | {slower} | {fdo:.2f} | {uso:.3f} | {eq} of {len(rs)} |")
-    lines += ["", "Optimal plan lengths equal Fast Downward's on every problem run: "
-              + ("**yes**." if all_equal else "**no** (see the rows marked ✗)."), "",
-              "Unsolvable problems (no plan; `-` lengths) count as equal when both planners say so.", "",
+                     f"{fdc:.2f} / {usc:.3f} | {slower} | {fdo:.2f} | {uso:.3f} | {eq} / {done} |")
+    lines += ["", "Our optimal plan lengths equal Fast Downward's on every problem where Fast Downward "
+              "finished: " + ("**yes**." if all_equal else "**no** (see the rows marked ✗)."),
+              "Unsolvable problems (no plan; `-` lengths) count as equal when both planners say so.",
+              f"Fast Downward's optimal search did not finish within {TIMEOUT} s on "
+              f"{len(unfinished)} problem(s)" + (": " + ", ".join(unfinished) if unfinished else "")
+              + " (marked ?).", "",
               "## Per problem", "",
               "| problem | FD lama s | len | ours s | len | FD opt config | FD opt s | len | ours opt s | len | |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         fl, ug, fo, uo = r["fd_lama"], r["ours_gbfs"], r["fd_optimal"], r["ours_optimal"]
-        mark = "" if fo["length"] == uo["length"] else "✗"
+        mark = "✗" if differ(r) else ("?" if not fd_finished(r) else "")
         lines.append(f"| {r['problem']} | {fl['wall_s']:.3f} | {fmt_len(fl['length'])} | {ug['wall_s']:.4f} | "
                      f"{fmt_len(ug['length'])} | {fo['config']} | {fo['wall_s']:.3f} | {fmt_len(fo['length'])} | "
                      f"{uo['wall_s']:.4f} | {fmt_len(uo['length'])} | {mark} |")
