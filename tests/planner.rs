@@ -84,7 +84,7 @@ fn ground(domain: &Domain, problem: &Path) -> GroundTask {
 fn check(task: &GroundTask, r: &SearchResult, name: &str) -> usize {
     let text = planner::plan_text(task, &r.plan);
     let steps = parse_plan(&text, name).expect("plan text reads back");
-    let v = task.validate(&steps, name).expect("plan resolves");
+    let v = task.validate(&steps, name);
     assert!(v.valid(), "{name}: invalid plan\n{text}\n{v}");
     r.plan.len()
 }
