@@ -8,3 +8,4 @@ pub mod assets;
 pub mod bank;
 pub mod model;
 pub mod pddl;
+pub mod planner;
