@@ -10,6 +10,7 @@ use nesypr::model::gguf::{GgufFile, Summary};
 use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
+use nesypr::pddl;
 
 #[derive(Parser)]
 #[command(
@@ -43,6 +44,14 @@ enum Command {
         max_tokens: usize,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+    },
+    /// Run a plan on a PDDL problem: the first failing step and precondition, the
+    /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
+    Validate {
+        domain: PathBuf,
+        problem: PathBuf,
+        /// One action per line: `(move a b)`, `move(a:t, b:t)` or `move a b`.
+        plan: PathBuf,
     },
 }
 
@@ -115,6 +124,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 (end - prefilled).as_secs_f64(),
                 out.stop
             );
+        }
+        Command::Validate {
+            domain,
+            problem,
+            plan,
+        } => {
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let task = pddl::GroundTask::new(&d, &p)?;
+            let steps = pddl::read_plan(&plan)?;
+            let v = task.validate(&steps, &plan.display().to_string())?;
+            println!("{v}");
+            if !v.valid() {
+                return Ok(ExitCode::FAILURE);
+            }
         }
     }
     Ok(ExitCode::SUCCESS)
