@@ -5,5 +5,6 @@
 //! feedback → banks. Each module owns one step; `main.rs` only wires them to the CLI.
 
 pub mod assets;
+pub mod memory;
 pub mod model;
 pub mod pddl;

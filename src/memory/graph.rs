@@ -1,0 +1,537 @@
+//! The memory module's equations as a candle autograd graph, for training (D1): the prompt
+//! and the blocks below the first memory layer run once in the fast backbone (their
+//! outputs are [`Features`]); the graph covers the memory layers, the frozen base blocks
+//! between and above them (weights dequantized to f32, the prompt's keys and values as
+//! constants), the final norm and the output head. The equations are those of
+//! [`MemoryHook`](super::MemoryHook), written once more with tensors.
+
+use std::collections::HashMap;
+
+use candle_core::{D, DType, Device, Tensor, Var};
+
+use super::{MemoryConfig, MemoryError, NORM_EPS, NamedTensors, vq};
+use crate::model::llama::{Config, RopeStyle};
+
+/// What the backbone computes once per example (without memory), and the targets.
+#[derive(Debug, Clone)]
+pub struct Features {
+    /// Prompt rows before the plan marker: W.
+    pub prompt_len: usize,
+    /// Per memory layer: the prompt's hidden states after that block (W × D).
+    pub prompt: Vec<Vec<f32>>,
+    /// The plan rows (the marker and the plan tokens but the last; P rows) after the first
+    /// memory layer's block, before its memory read (P × D).
+    pub plan: Vec<f32>,
+    /// Per block above the first memory layer: the prompt's keys and values (W × kv_dim).
+    pub kv: Vec<(Vec<f32>, Vec<f32>)>,
+    /// The token each plan row must predict (P).
+    pub targets: Vec<u32>,
+}
+
+/// One frozen decoder block, f32 (matrices stored transposed, `in × out`).
+struct Block {
+    attn_norm: Tensor,
+    wq: Tensor,
+    wk: Tensor,
+    wv: Tensor,
+    wo: Tensor,
+    bias: Option<[Tensor; 3]>,
+    ffn_norm: Tensor,
+    w_gate: Tensor,
+    w_up: Tensor,
+    w_down: Tensor,
+}
+
+/// The frozen base model above the first memory layer.
+pub struct FrozenTop {
+    cfg: Config,
+    /// Index of the first block in `blocks`.
+    first: usize,
+    blocks: Vec<Block>,
+    out_norm: Tensor,
+    /// Output head, transposed: D × vocab.
+    output: Tensor,
+    inv_freq: Vec<f32>,
+    dtype: DType,
+}
+
+impl FrozenTop {
+    /// Takes GGUF-named f32 tensors (`blk.N.*` for N ≥ `first`, `output_norm.weight`,
+    /// `output.weight` or the tied `token_embd.weight`, optional `rope_freqs.weight`).
+    pub fn from_tensors(
+        cfg: &Config,
+        first: usize,
+        t: &HashMap<String, Tensor>,
+        dtype: DType,
+    ) -> Result<Self, MemoryError> {
+        let get = |n: &str| -> Result<Tensor, MemoryError> {
+            t.get(n)
+                .ok_or_else(|| MemoryError::Config(format!("base tensor {n} is missing")))
+                .and_then(|x| Ok(x.to_dtype(dtype)?))
+        };
+        let tr = |n: &str| -> Result<Tensor, MemoryError> { Ok(get(n)?.t()?.contiguous()?) };
+        let mut blocks = Vec::new();
+        for i in first..cfg.layers {
+            let n = |s: &str| format!("blk.{i}.{s}");
+            let bias = if cfg.arch == "qwen2" {
+                Some([
+                    get(&n("attn_q.bias"))?,
+                    get(&n("attn_k.bias"))?,
+                    get(&n("attn_v.bias"))?,
+                ])
+            } else {
+                None
+            };
+            blocks.push(Block {
+                attn_norm: get(&n("attn_norm.weight"))?,
+                wq: tr(&n("attn_q.weight"))?,
+                wk: tr(&n("attn_k.weight"))?,
+                wv: tr(&n("attn_v.weight"))?,
+                wo: tr(&n("attn_output.weight"))?,
+                bias,
+                ffn_norm: get(&n("ffn_norm.weight"))?,
+                w_gate: tr(&n("ffn_gate.weight"))?,
+                w_up: tr(&n("ffn_up.weight"))?,
+                w_down: tr(&n("ffn_down.weight"))?,
+            });
+        }
+        let output = if t.contains_key("output.weight") {
+            tr("output.weight")?
+        } else {
+            tr("token_embd.weight")?
+        };
+        let hd = cfg.head_dim;
+        let factors = match t.get("rope_freqs.weight") {
+            Some(f) => Some(f.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            None => None,
+        };
+        let inv_freq = (0..hd / 2)
+            .map(|i| {
+                let f = cfg.rope_base.powf(-((2 * i) as f32) / hd as f32);
+                factors.as_ref().map_or(f, |fs| f / fs[i])
+            })
+            .collect();
+        Ok(Self {
+            cfg: cfg.clone(),
+            first,
+            blocks,
+            out_norm: get("output_norm.weight")?,
+            output,
+            inv_freq,
+            dtype,
+        })
+    }
+
+    /// Reads and dequantizes the tensors `from_tensors` needs from a GGUF file.
+    pub fn load(
+        path: &std::path::Path,
+        cfg: &Config,
+        first: usize,
+        dtype: DType,
+    ) -> Result<Self, MemoryError> {
+        use candle_core::quantized::gguf_file;
+        let file = path.display().to_string();
+        let err = |msg: String| MemoryError::Weights {
+            file: file.clone(),
+            msg,
+        };
+        let mut f = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+        let content = gguf_file::Content::read(&mut f).map_err(|e| err(e.to_string()))?;
+        let mut t = HashMap::new();
+        let names: Vec<String> = content.tensor_infos.keys().cloned().collect();
+        for name in names {
+            let wanted = match name.strip_prefix("blk.") {
+                Some(rest) => rest
+                    .split('.')
+                    .next()
+                    .and_then(|b| b.parse::<usize>().ok())
+                    .is_some_and(|b| b >= first),
+                None => true,
+            };
+            if !wanted
+                || (name == "token_embd.weight"
+                    && content.tensor_infos.contains_key("output.weight"))
+            {
+                continue;
+            }
+            let q = content
+                .tensor(&mut f, &name, &Device::Cpu)
+                .map_err(|e| err(e.to_string()))?;
+            t.insert(name, q.dequantize(&Device::Cpu)?);
+        }
+        Self::from_tensors(cfg, first, &t, dtype)
+    }
+
+    pub fn first(&self) -> usize {
+        self.first
+    }
+
+    /// Rotary cos and sin of positions `start..start + n`: two (n × hd/2) tensors.
+    fn rope_tables(&self, start: usize, n: usize) -> Result<(Tensor, Tensor), MemoryError> {
+        let h = self.inv_freq.len();
+        let (mut c, mut s) = (Vec::with_capacity(n * h), Vec::with_capacity(n * h));
+        for p in start..start + n {
+            for f in &self.inv_freq {
+                let (sn, cs) = (p as f32 * f).sin_cos();
+                c.push(cs);
+                s.push(sn);
+            }
+        }
+        let dev = &Device::Cpu;
+        Ok((
+            Tensor::from_vec(c, (n, 1, h), dev)?.to_dtype(self.dtype)?,
+            Tensor::from_vec(s, (n, 1, h), dev)?.to_dtype(self.dtype)?,
+        ))
+    }
+
+    /// x (n × heads × hd) rotated.
+    fn rope(&self, x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor, MemoryError> {
+        let (n, heads, hd) = x.dims3()?;
+        let half = hd / 2;
+        let (x0, x1) = match self.cfg.rope_style {
+            RopeStyle::Interleaved => {
+                let x = x.reshape((n, heads, half, 2))?;
+                (
+                    x.narrow(3, 0, 1)?.squeeze(3)?,
+                    x.narrow(3, 1, 1)?.squeeze(3)?,
+                )
+            }
+            RopeStyle::Halves => (x.narrow(2, 0, half)?, x.narrow(2, half, half)?),
+        };
+        let o0 = (x0.broadcast_mul(cos)? - x1.broadcast_mul(sin)?)?;
+        let o1 = (x0.broadcast_mul(sin)? + x1.broadcast_mul(cos)?)?;
+        Ok(match self.cfg.rope_style {
+            RopeStyle::Interleaved => Tensor::stack(&[o0, o1], 3)?.reshape((n, heads, hd))?,
+            RopeStyle::Halves => Tensor::cat(&[o0, o1], 2)?,
+        })
+    }
+
+    /// Block `b` (absolute index) on the plan rows `x` (P × D) at positions W.., over the
+    /// prompt's keys and values `kv` (W × kv_dim, keys already rotated).
+    fn block(
+        &self,
+        b: usize,
+        x: &Tensor,
+        w: usize,
+        kv: (&Tensor, &Tensor),
+    ) -> Result<Tensor, MemoryError> {
+        let c = &self.cfg;
+        let blk = &self.blocks[b - self.first];
+        let p = x.dim(0)?;
+        let (h, kvh, hd) = (c.heads, c.kv_heads, c.head_dim);
+        let xn = rms_norm(x, &blk.attn_norm, c.rms_eps)?;
+        let (mut q, mut k, mut v) = (
+            xn.matmul(&blk.wq)?,
+            xn.matmul(&blk.wk)?,
+            xn.matmul(&blk.wv)?,
+        );
+        if let Some([bq, bk, bv]) = &blk.bias {
+            q = q.broadcast_add(bq)?;
+            k = k.broadcast_add(bk)?;
+            v = v.broadcast_add(bv)?;
+        }
+        let (cos, sin) = self.rope_tables(w, p)?;
+        let q = self.rope(&q.reshape((p, h, hd))?, &cos, &sin)?;
+        let k = self.rope(&k.reshape((p, kvh, hd))?, &cos, &sin)?;
+        let k = Tensor::cat(&[kv.0.reshape((w, kvh, hd))?, k], 0)?;
+        let v = Tensor::cat(&[kv.1.reshape((w, kvh, hd))?, v.reshape((p, kvh, hd))?], 0)?;
+        let n = w + p;
+        // (n, kvh, hd) → (h, n, hd), head j reading kv head j / group.
+        let expand = |t: Tensor| -> Result<Tensor, MemoryError> {
+            Ok(t.transpose(0, 1)?
+                .unsqueeze(1)?
+                .broadcast_as((kvh, h / kvh, n, hd))?
+                .contiguous()?
+                .reshape((h, n, hd))?)
+        };
+        let (k, v) = (expand(k)?, expand(v)?);
+        let q = q.transpose(0, 1)?.contiguous()?; // (h, p, hd)
+        let scores = (q.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?;
+        let mask: Vec<f32> = (0..p)
+            .flat_map(|i| (0..n).map(move |j| if j > w + i { -1e9 } else { 0.0 }))
+            .collect();
+        let mask = Tensor::from_vec(mask, (p, n), &Device::Cpu)?.to_dtype(self.dtype)?;
+        let att = softmax_last(&scores.broadcast_add(&mask)?)?;
+        let o = att
+            .matmul(&v)?
+            .transpose(0, 1)?
+            .contiguous()?
+            .reshape((p, h * hd))?;
+        let x = (x + o.matmul(&blk.wo)?)?;
+        let xn = rms_norm(&x, &blk.ffn_norm, c.rms_eps)?;
+        let g = xn.matmul(&blk.w_gate)?;
+        let u = xn.matmul(&blk.w_up)?;
+        let a = (g.clone() * sigmoid(&g)?)?.mul(&u)?;
+        Ok((x + a.matmul(&blk.w_down)?)?)
+    }
+
+    /// Logits of the plan rows (P × vocab).
+    fn head(&self, x: &Tensor) -> Result<Tensor, MemoryError> {
+        Ok(rms_norm(x, &self.out_norm, self.cfg.rms_eps)?.matmul(&self.output)?)
+    }
+}
+
+/// The trainable memory parameters (all but the book) and the book, a constant that the
+/// EMA updates.
+pub struct MemoryVars {
+    pub cfg: MemoryConfig,
+    /// In [`MemoryConfig::tensors`] order, without the book.
+    pub vars: Vec<(String, Var)>,
+    pub book: Vec<f32>,
+    index: HashMap<String, usize>,
+    dtype: DType,
+}
+
+impl MemoryVars {
+    pub fn new(
+        cfg: MemoryConfig,
+        tensors: &[(String, Vec<usize>, Vec<f32>)],
+        dtype: DType,
+    ) -> Result<Self, MemoryError> {
+        let mut vars = Vec::new();
+        let mut book = None;
+        for (name, shape, values) in tensors {
+            if name == "book" {
+                book = Some(values.clone());
+                continue;
+            }
+            let t = Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu)?
+                .to_dtype(dtype)?;
+            vars.push((name.clone(), Var::from_tensor(&t)?));
+        }
+        let book = book.ok_or_else(|| MemoryError::Config("no procedure-book tensor".into()))?;
+        let index = vars
+            .iter()
+            .enumerate()
+            .map(|(i, (n, _))| (n.clone(), i))
+            .collect();
+        Ok(Self {
+            cfg,
+            vars,
+            book,
+            index,
+            dtype,
+        })
+    }
+
+    fn v(&self, layer: usize, name: &str) -> &Tensor {
+        self.vars[self.index[&format!("mem.{layer}.{name}")]]
+            .1
+            .as_tensor()
+    }
+
+    /// Every tensor, the book included, as f32 values.
+    pub fn tensors(&self) -> Result<NamedTensors, MemoryError> {
+        let mut out = Vec::new();
+        for (n, v) in &self.vars {
+            let t = v.as_tensor().to_dtype(DType::F32)?;
+            out.push((n.clone(), t.dims().to_vec(), t.flatten_all()?.to_vec1()?));
+        }
+        out.push((
+            "book".into(),
+            vec![self.cfg.units, self.cfg.unit_dim],
+            self.book.clone(),
+        ));
+        Ok(out)
+    }
+}
+
+/// One layer's working memory as the graph computed it.
+pub struct Written {
+    /// M as values (S × D), for the EMA update.
+    pub m: Vec<f32>,
+    pub codes: Vec<u8>,
+}
+
+/// The losses of one example.
+pub struct Losses {
+    /// Mean cross-entropy over the plan tokens (a scalar tensor).
+    pub ce: Tensor,
+    /// Σ over layers of mean ‖M − sg(R)‖² (the commitment term; its codebook twin
+    /// ‖sg(M) − R‖² has the same value and no gradient here, C being updated by EMA).
+    pub vq: Tensor,
+    pub written: Vec<Written>,
+}
+
+/// Whether R passes gradients to M (the straight-through estimator) or is a constant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Vq {
+    StraightThrough,
+    Constant,
+}
+
+/// Runs one example through memory and the frozen top; returns the losses and, per plan
+/// row, the logits (P × vocab).
+pub fn forward(
+    top: &FrozenTop,
+    mem: &MemoryVars,
+    f: &Features,
+    vq_mode: Vq,
+) -> Result<(Losses, Tensor), MemoryError> {
+    let (cfg, dev, dt) = (&mem.cfg, &Device::Cpu, mem.dtype);
+    let (d, a, w) = (cfg.hidden, cfg.key_dim, f.prompt_len);
+    let p = f.targets.len();
+    let mut x = Tensor::from_vec(f.plan.clone(), (p, d), dev)?.to_dtype(dt)?;
+    let mut vq_loss = Tensor::zeros((), dt, dev)?;
+    let mut written = Vec::new();
+    let scale = 1.0 / (a as f64).sqrt();
+    for b in cfg.layers[0]..top.cfg.layers {
+        if b > cfg.layers[0] {
+            let (k, v) = &f.kv[b - cfg.layers[0] - 1];
+            let k = Tensor::from_vec(k.clone(), (w, top.cfg.kv_dim()), dev)?.to_dtype(dt)?;
+            let v = Tensor::from_vec(v.clone(), (w, top.cfg.kv_dim()), dev)?.to_dtype(dt)?;
+            x = top.block(b, &x, w, (&k, &v))?;
+        }
+        let Some(i) = cfg.slot_of(b) else { continue };
+        // Write: U = softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up);
+        // M = g⊙U + (1−g)⊙E.
+        let hn = norm(&Tensor::from_vec(f.prompt[i].clone(), (w, d), dev)?.to_dtype(dt)?)?;
+        let slots = mem.v(i, "slots");
+        let qw = norm(slots)?.matmul(mem.v(i, "w_qw"))?;
+        let kw = hn.matmul(mem.v(i, "w_kw"))?;
+        let vw = hn.matmul(mem.v(i, "w_vw"))?;
+        let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
+        let u = att.matmul(&vw)?;
+        let g = sigmoid(
+            &u.matmul(mem.v(i, "w_up"))?
+                .broadcast_add(mem.v(i, "b_up"))?,
+        )?;
+        let m = ((&g * &u)? + (g.affine(-1.0, 1.0)? * slots)?)?;
+        // R = VQ(M), chunk by chunk.
+        let mv: Vec<f32> = m.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let mut codes = vec![0u8; cfg.slots * cfg.chunks()];
+        let mut rv = vec![0f32; mv.len()];
+        vq::quantize(&mem.book, cfg.unit_dim, &mv, &mut codes, &mut rv);
+        let r = Tensor::from_vec(rv, (cfg.slots, d), dev)?.to_dtype(dt)?;
+        vq_loss = (vq_loss + (&m - &r)?.sqr()?.mean_all()?)?;
+        let r = match vq_mode {
+            Vq::StraightThrough => (&m + (&r - &m)?.detach())?,
+            Vq::Constant => r,
+        };
+        // Read: p = softmax(n(x)W_qr (n(M)W_kr)ᵀ/√a); e = pM; h = e + σ(g_o⊙e + b_o)⊙pR;
+        // x ← x + hW_o.
+        let keys = norm(&m)?.matmul(mem.v(i, "w_kr"))?;
+        let q = norm(&x)?.matmul(mem.v(i, "w_qr"))?;
+        let pr = softmax_last(&(q.matmul(&keys.t()?)? * scale)?)?;
+        let e = pr.matmul(&m)?;
+        let go = sigmoid(
+            &e.broadcast_mul(mem.v(i, "g_o"))?
+                .broadcast_add(mem.v(i, "b_o"))?,
+        )?;
+        let h = (&e + (go * pr.matmul(&r)?)?)?;
+        x = (x + h.matmul(mem.v(i, "w_o"))?)?;
+        written.push(Written { m: mv, codes });
+    }
+    let logits = top.head(&x)?;
+    let targets = Tensor::from_vec(f.targets.clone(), (p, 1), dev)?;
+    let max = logits.max_keepdim(D::Minus1)?.detach();
+    let shifted = logits.broadcast_sub(&max)?;
+    let lse = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
+    let picked = shifted.gather(&targets, 1)?;
+    let ce = (lse - picked)?.mean_all()?;
+    Ok((
+        Losses {
+            ce,
+            vq: vq_loss,
+            written,
+        },
+        logits,
+    ))
+}
+
+fn norm(x: &Tensor) -> Result<Tensor, MemoryError> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    Ok(x.broadcast_div(&(ms + NORM_EPS as f64)?.sqrt()?)?)
+}
+
+fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> Result<Tensor, MemoryError> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    Ok(x.broadcast_div(&(ms + eps as f64)?.sqrt()?)?
+        .broadcast_mul(w)?)
+}
+
+fn sigmoid(x: &Tensor) -> Result<Tensor, MemoryError> {
+    Ok((x.neg()?.exp()? + 1.0)?.recip()?)
+}
+
+fn softmax_last(x: &Tensor) -> Result<Tensor, MemoryError> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let e = x.broadcast_sub(&max)?.exp()?;
+    Ok(e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?)
+}
+
+/// Records, without changing anything, what [`Features`] needs from a base forward pass.
+struct Record<'a> {
+    cfg: &'a MemoryConfig,
+    prompt_len: usize,
+    d: usize,
+    prompt: Vec<Vec<f32>>,
+    plan: Vec<f32>,
+}
+
+impl crate::model::llama::BlockHook for Record<'_> {
+    fn after_block(&mut self, layer: usize, rows: &[crate::model::llama::RowInfo], h: &mut [f32]) {
+        let Some(i) = self.cfg.slot_of(layer) else {
+            return;
+        };
+        for (info, x) in rows.iter().zip(h.chunks_exact(self.d)) {
+            if info.pos < self.prompt_len {
+                self.prompt[i].extend_from_slice(x);
+            } else if i == 0 {
+                self.plan.extend_from_slice(x);
+            }
+        }
+    }
+}
+
+/// Runs `tokens` (the prompt's `prompt_len` tokens before the plan marker, then the marker
+/// and the plan) through the base model once and keeps the [`Features`] of the example:
+/// the plan rows are `tokens[prompt_len..len-1]`, their targets `tokens[prompt_len+1..]`.
+pub fn extract(
+    model: &crate::model::llama::Model,
+    scratch: &mut crate::model::llama::Scratch,
+    cfg: &MemoryConfig,
+    tokens: &[u32],
+    prompt_len: usize,
+) -> Result<Features, MemoryError> {
+    use crate::model::kv_cache::KvCache;
+    if prompt_len == 0 || prompt_len + 2 > tokens.len() {
+        return Err(MemoryError::Hook(format!(
+            "example of {} tokens with a prompt of {prompt_len}: need a prompt, a marker and \
+             at least one plan token",
+            tokens.len()
+        )));
+    }
+    let mc = model.config();
+    let inputs = &tokens[..tokens.len() - 1];
+    let mut rec = Record {
+        cfg,
+        prompt_len,
+        d: mc.hidden,
+        prompt: vec![Vec::new(); cfg.layers.len()],
+        plan: Vec::new(),
+    };
+    let mut cache = KvCache::new(mc, inputs.len());
+    crate::model::generate::prefill(model, scratch, &mut cache, inputs, &mut rec)
+        .map_err(|e| MemoryError::Hook(e.to_string()))?;
+    let kvd = mc.kv_dim();
+    let kv = (cfg.layers[0] + 1..mc.layers)
+        .map(|b| {
+            let (mut k, mut v) = (Vec::new(), Vec::new());
+            for (ks, vs) in cache.segments(b, prompt_len) {
+                k.extend_from_slice(ks);
+                v.extend_from_slice(vs);
+            }
+            k.truncate(prompt_len * kvd);
+            v.truncate(prompt_len * kvd);
+            (k, v)
+        })
+        .collect();
+    Ok(Features {
+        prompt_len,
+        prompt: rec.prompt,
+        plan: rec.plan,
+        kv,
+        targets: tokens[prompt_len + 1..].to_vec(),
+    })
+}

@@ -1,0 +1,223 @@
+//! The memory module at inference, on the backbone's block hook: prompt rows (positions
+//! before the plan marker) are kept per memory layer; at the first plan row the working
+//! memory M is written from them and quantized into R; every plan row then reads M and R.
+//! All buffers are sized at construction: no allocation per token.
+
+use super::weights::{Layer, MemoryWeights};
+use super::{MemoryError, matmul, norm_rows, sigmoid, softmax, vq};
+use crate::model::llama::{BlockHook, RowInfo};
+
+/// One sequence's memory: its prompt rows and, once written, M, R and the read keys.
+struct Seq {
+    /// Position of the plan marker: rows before it write, rows from it read.
+    plan_start: usize,
+    /// Prompt rows seen, per memory layer.
+    seen: Vec<usize>,
+    written: Vec<bool>,
+    /// Per memory layer: prompt hidden states (max_prompt × D).
+    prompt: Vec<Vec<f32>>,
+    /// Per memory layer: M and R (S × D), codes (S × q), read keys n(M)·W_kr (S × a).
+    m: Vec<Vec<f32>>,
+    r: Vec<Vec<f32>>,
+    codes: Vec<Vec<u8>>,
+    keys: Vec<Vec<f32>>,
+}
+
+/// Scratch of the write (sized for the longest prompt) and of the read of one row.
+struct Work {
+    hn: Vec<f32>,
+    kw: Vec<f32>,
+    vw: Vec<f32>,
+    qw: Vec<f32>,
+    att: Vec<f32>,
+    u: Vec<f32>,
+    gate: Vec<f32>,
+    xn: Vec<f32>,
+    q: Vec<f32>,
+    p: Vec<f32>,
+    h: Vec<f32>,
+    out: Vec<f32>,
+}
+
+/// The memory module as a [`BlockHook`] over up to `max_seqs` sequences.
+pub struct MemoryHook<'w> {
+    w: &'w MemoryWeights,
+    max_prompt: usize,
+    seqs: Vec<Seq>,
+    work: Work,
+    /// Set when a plan row arrived before all of its prompt rows were seen.
+    incomplete: Option<usize>,
+}
+
+impl<'w> MemoryHook<'w> {
+    /// A hook for prompts of up to `max_prompt` tokens.
+    pub fn new(w: &'w MemoryWeights, max_seqs: usize, max_prompt: usize) -> Self {
+        let c = w.config();
+        let (d, s, a, l) = (c.hidden, c.slots, c.key_dim, c.layers.len());
+        let seq = || Seq {
+            plan_start: 0,
+            seen: vec![0; l],
+            written: vec![false; l],
+            prompt: vec![vec![0.0; max_prompt * d]; l],
+            m: vec![vec![0.0; s * d]; l],
+            r: vec![vec![0.0; s * d]; l],
+            codes: vec![vec![0; s * c.chunks()]; l],
+            keys: vec![vec![0.0; s * a]; l],
+        };
+        Self {
+            w,
+            max_prompt,
+            seqs: (0..max_seqs.max(1)).map(|_| seq()).collect(),
+            work: Work {
+                hn: vec![0.0; max_prompt * d],
+                kw: vec![0.0; max_prompt * a],
+                vw: vec![0.0; max_prompt * d],
+                qw: vec![0.0; s * a],
+                att: vec![0.0; s * max_prompt],
+                u: vec![0.0; s * d],
+                gate: vec![0.0; s * d],
+                xn: vec![0.0; d],
+                q: vec![0.0; a],
+                p: vec![0.0; s],
+                h: vec![0.0; d],
+                out: vec![0.0; d],
+            },
+            incomplete: None,
+        }
+    }
+
+    /// Starts sequence `seq` over: its prompt is the `plan_start` tokens before the plan
+    /// marker (the marker's row is the first to read memory).
+    pub fn begin(&mut self, seq: usize, plan_start: usize) -> Result<(), MemoryError> {
+        if plan_start == 0 || plan_start > self.max_prompt {
+            return Err(MemoryError::Hook(format!(
+                "prompt of {plan_start} tokens; this hook holds 1..={}",
+                self.max_prompt
+            )));
+        }
+        let st = self
+            .seqs
+            .get_mut(seq)
+            .ok_or_else(|| MemoryError::Hook(format!("no sequence {seq}")))?;
+        st.plan_start = plan_start;
+        st.seen.fill(0);
+        st.written.fill(false);
+        self.incomplete = None;
+        Ok(())
+    }
+
+    /// Whether every plan row so far read a memory written from its whole prompt.
+    pub fn check(&self) -> Result<(), MemoryError> {
+        match self.incomplete {
+            Some(seq) => Err(MemoryError::Hook(format!(
+                "sequence {seq} read memory before all its prompt rows passed the hook \
+                 (a cached prefix skips the hook: give the hook the whole prompt)"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    /// The codes of R of sequence `seq` at memory layer `i` (S × q), once written.
+    pub fn codes(&self, seq: usize, i: usize) -> &[u8] {
+        &self.seqs[seq].codes[i]
+    }
+
+    fn write(&mut self, seq: usize, i: usize) {
+        let c = self.w.config();
+        let (d, s, a, t) = (c.hidden, c.slots, c.key_dim, self.seqs[seq].plan_start);
+        let lw = self.w.layer(i);
+        let (st, wk) = (&mut self.seqs[seq], &mut self.work);
+        // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw
+        norm_rows(&st.prompt[i][..t * d], d, &mut wk.hn[..t * d]);
+        matmul(&wk.hn[..t * d], lw.w_kw, d, a, &mut wk.kw[..t * a]);
+        matmul(&wk.hn[..t * d], lw.w_vw, d, d, &mut wk.vw[..t * d]);
+        norm_rows(lw.slots, d, &mut wk.u);
+        matmul(&wk.u, lw.w_qw, d, a, &mut wk.qw);
+        let scale = 1.0 / (a as f32).sqrt();
+        for j in 0..s {
+            let row = &mut wk.att[j * t..(j + 1) * t];
+            let qj = &wk.qw[j * a..(j + 1) * a];
+            for (x, k) in row.iter_mut().zip(wk.kw.chunks_exact(a)) {
+                *x = qj.iter().zip(k).map(|(p, q)| p * q).sum::<f32>() * scale;
+            }
+            softmax(row);
+        }
+        matmul(&wk.att[..s * t], &wk.vw[..t * d], t, d, &mut wk.u);
+        // g = σ(U W_up + b_up); M = g ⊙ U + (1 − g) ⊙ E
+        matmul(&wk.u, lw.w_up, d, d, &mut wk.gate);
+        let m = &mut st.m[i];
+        for (j, mj) in m.iter_mut().enumerate() {
+            let g = sigmoid(wk.gate[j] + lw.b_up[j % d]);
+            *mj = g * wk.u[j] + (1.0 - g) * lw.slots[j];
+        }
+        // R = VQ(M); read keys n(M) W_kr.
+        vq::quantize(self.w.book(), c.unit_dim, m, &mut st.codes[i], &mut st.r[i]);
+        norm_rows(m, d, &mut wk.u);
+        matmul(&wk.u, lw.w_kr, d, a, &mut st.keys[i]);
+        st.written[i] = true;
+    }
+
+    fn read(&mut self, seq: usize, i: usize, x: &mut [f32]) {
+        let c = self.w.config();
+        let (d, s, a) = (c.hidden, c.slots, c.key_dim);
+        let lw: Layer<'_> = self.w.layer(i);
+        let (st, wk) = (&self.seqs[seq], &mut self.work);
+        // p = softmax(n(x)W_qr · keysᵀ / √a); e = pM; r = pR; h = e + σ(g_o ⊙ e + b_o) ⊙ r
+        norm_rows(x, d, &mut wk.xn);
+        matmul(&wk.xn, lw.w_qr, d, a, &mut wk.q);
+        let scale = 1.0 / (a as f32).sqrt();
+        for (p, k) in wk.p.iter_mut().zip(st.keys[i].chunks_exact(a)) {
+            *p = wk.q.iter().zip(k).map(|(u, v)| u * v).sum::<f32>() * scale;
+        }
+        softmax(&mut wk.p);
+        wk.h.fill(0.0);
+        wk.out.fill(0.0);
+        for j in 0..s {
+            let pj = wk.p[j];
+            let (mj, rj) = (&st.m[i][j * d..(j + 1) * d], &st.r[i][j * d..(j + 1) * d]);
+            for ((e, r), (&mv, &rv)) in
+                wk.h.iter_mut()
+                    .zip(wk.out.iter_mut())
+                    .zip(mj.iter().zip(rj))
+            {
+                *e += pj * mv;
+                *r += pj * rv;
+            }
+        }
+        for k in 0..d {
+            let g = sigmoid(lw.g_o[k] * wk.h[k] + lw.b_o[k]);
+            wk.h[k] += g * wk.out[k];
+        }
+        // x += h W_o
+        matmul(&wk.h, lw.w_o, d, d, &mut wk.out);
+        for (v, o) in x.iter_mut().zip(&wk.out) {
+            *v += o;
+        }
+    }
+}
+
+impl BlockHook for MemoryHook<'_> {
+    fn after_block(&mut self, layer: usize, rows: &[RowInfo], hidden: &mut [f32]) {
+        let Some(i) = self.w.config().slot_of(layer) else {
+            return;
+        };
+        let d = self.w.config().hidden;
+        for (info, x) in rows.iter().zip(hidden.chunks_exact_mut(d)) {
+            let Some(st) = self.seqs.get_mut(info.seq) else {
+                continue;
+            };
+            if info.pos < st.plan_start {
+                st.prompt[i][info.pos * d..(info.pos + 1) * d].copy_from_slice(x);
+                st.seen[i] += 1;
+                continue;
+            }
+            if !st.written[i] {
+                if st.seen[i] != st.plan_start {
+                    self.incomplete = Some(info.seq);
+                }
+                self.write(info.seq, i);
+            }
+            self.read(info.seq, i, x);
+        }
+    }
+}

@@ -1,0 +1,203 @@
+//! The NeSyPr memory module (DESIGN.md D1-D3): at each memory layer the prompt's hidden
+//! states write a working memory M of S slots, every slot is vector-quantized in
+//! q = D/d chunks against one shared procedure-book C (K units of dimension d), giving the
+//! runtime procedure R, and the plan tokens read M and R through a gated, zero-initialized
+//! residual. The equations are in docs/memory.md.
+//!
+//! `weights` holds the parameters (memory-mapped safetensors), `vq` the nearest-unit
+//! search and the EMA update of C, `hook` the allocation-free inference path on the
+//! backbone's [`BlockHook`](crate::model::llama::BlockHook), `graph` the same
+//! equations as a candle autograd graph for training.
+
+pub mod graph;
+pub mod hook;
+pub mod vq;
+pub mod weights;
+
+#[cfg(test)]
+pub(crate) mod tests;
+
+pub use hook::MemoryHook;
+pub use weights::MemoryWeights;
+
+use serde::{Deserialize, Serialize};
+
+/// Tensors by name, with shape and f32 values (row-major).
+pub type NamedTensors = Vec<(String, Vec<usize>, Vec<f32>)>;
+
+/// Epsilon of the weightless RMS normalization the memory module applies to its inputs.
+pub const NORM_EPS: f32 = 1e-6;
+
+/// The shape of a memory module: which blocks carry it and its sizes.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryConfig {
+    /// Decoder blocks (0-based, increasing) after which memory is written and read.
+    pub layers: Vec<usize>,
+    /// Hidden size D of the base model.
+    pub hidden: usize,
+    /// Slots S of the working memory.
+    pub slots: usize,
+    /// Procedure-units K in the procedure-book (at most 256: a code is one byte).
+    pub units: usize,
+    /// Dimension d of a procedure-unit; D must be a multiple of it.
+    pub unit_dim: usize,
+    /// Width a of the slot/token attention keys and queries.
+    pub key_dim: usize,
+}
+
+/// A memory configuration that cannot work.
+#[derive(Debug, thiserror::Error)]
+pub enum MemoryError {
+    #[error("memory config: {0}")]
+    Config(String),
+    #[error("memory weights {file}: {msg}")]
+    Weights { file: String, msg: String },
+    #[error("memory hook: {0}")]
+    Hook(String),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+impl MemoryConfig {
+    /// Chunks per slot, q = D/d.
+    pub fn chunks(&self) -> usize {
+        self.hidden / self.unit_dim
+    }
+
+    /// Checks the config against a base model of `blocks` decoder blocks.
+    pub fn check(&self, blocks: usize) -> Result<(), MemoryError> {
+        let bad = |m: String| Err(MemoryError::Config(m));
+        if self.layers.is_empty() {
+            return bad("no memory layers".into());
+        }
+        if self.layers.windows(2).any(|w| w[0] >= w[1]) {
+            return bad(format!("layers {:?} are not increasing", self.layers));
+        }
+        if let Some(&l) = self.layers.last().filter(|&&l| l >= blocks) {
+            return bad(format!("layer {l} but the base model has {blocks} blocks"));
+        }
+        if self.slots == 0 || self.key_dim == 0 || self.unit_dim == 0 {
+            return bad("slots, key_dim and unit_dim must be positive".into());
+        }
+        if self.units == 0 || self.units > 256 {
+            return bad(format!("units K = {} must be in 1..=256", self.units));
+        }
+        if !self.hidden.is_multiple_of(self.unit_dim) {
+            return bad(format!(
+                "hidden size {} is not a multiple of unit_dim {}",
+                self.hidden, self.unit_dim
+            ));
+        }
+        Ok(())
+    }
+
+    /// The position of decoder block `block` among the memory layers.
+    pub fn slot_of(&self, block: usize) -> Option<usize> {
+        self.layers.iter().position(|&l| l == block)
+    }
+
+    /// Names and shapes of every tensor of a memory module, in a fixed order.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>)> {
+        let (d, a, s) = (self.hidden, self.key_dim, self.slots);
+        let mut out = Vec::new();
+        for i in 0..self.layers.len() {
+            for (name, shape) in [
+                ("slots", vec![s, d]),
+                ("w_qw", vec![d, a]),
+                ("w_kw", vec![d, a]),
+                ("w_vw", vec![d, d]),
+                ("w_up", vec![d, d]),
+                ("b_up", vec![d]),
+                ("w_qr", vec![d, a]),
+                ("w_kr", vec![d, a]),
+                ("g_o", vec![d]),
+                ("b_o", vec![d]),
+                ("w_o", vec![d, d]),
+            ] {
+                out.push((format!("mem.{i}.{name}"), shape));
+            }
+        }
+        out.push(("book".into(), vec![self.units, self.unit_dim]));
+        out
+    }
+}
+
+/// `x / sqrt(mean(x²) + ε)`, row by row (`x` and `out` hold rows of `d`).
+pub(crate) fn norm_rows(x: &[f32], d: usize, out: &mut [f32]) {
+    for (xr, or) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let ms = xr.iter().map(|v| v * v).sum::<f32>() / d as f32;
+        let inv = 1.0 / (ms + NORM_EPS).sqrt();
+        for (o, v) in or.iter_mut().zip(xr) {
+            *o = v * inv;
+        }
+    }
+}
+
+/// `out (n × k) = x (n × m) · w (m × k)`, all row-major.
+pub(crate) fn matmul(x: &[f32], w: &[f32], m: usize, k: usize, out: &mut [f32]) {
+    for (xr, or) in x.chunks_exact(m).zip(out.chunks_exact_mut(k)) {
+        or.fill(0.0);
+        for (&xv, wr) in xr.iter().zip(w.chunks_exact(k)) {
+            for (o, &wv) in or.iter_mut().zip(wr) {
+                *o += xv * wv;
+            }
+        }
+    }
+}
+
+/// In-place softmax of `x`.
+pub(crate) fn softmax(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    for v in x.iter_mut() {
+        *v /= sum;
+    }
+}
+
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[cfg(test)]
+mod unit_tests {
+    use super::*;
+
+    fn cfg() -> MemoryConfig {
+        MemoryConfig {
+            layers: vec![28, 29],
+            hidden: 576,
+            slots: 8,
+            units: 256,
+            unit_dim: 32,
+            key_dim: 64,
+        }
+    }
+
+    #[test]
+    fn config_checks() {
+        assert!(cfg().check(30).is_ok());
+        assert_eq!(cfg().chunks(), 18);
+        assert!(cfg().check(29).is_err());
+        let mut c = cfg();
+        c.unit_dim = 28;
+        assert!(c.check(30).is_err());
+        let mut c = cfg();
+        c.layers = vec![29, 28];
+        assert!(c.check(30).is_err());
+        let mut c = cfg();
+        c.units = 300;
+        assert!(c.check(30).is_err());
+    }
+
+    #[test]
+    fn matmul_is_row_times_matrix() {
+        // [1 2] · [[1 2 3] [4 5 6]] = [9 12 15]
+        let mut out = [0.0; 3];
+        matmul(&[1.0, 2.0], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3, &mut out);
+        assert_eq!(out, [9.0, 12.0, 15.0]);
+    }
+}

@@ -1,0 +1,242 @@
+//! Tests of the memory module on a tiny random llama GGUF written here: identity at
+//! initialization, the inference hook against the training graph, and the graph's
+//! gradients against finite differences.
+
+use std::collections::HashMap;
+
+use candle_core::quantized::gguf_file::{self, Value};
+use candle_core::quantized::{GgmlDType, QTensor};
+use candle_core::{DType, Device, Tensor};
+
+use super::graph::{self, FrozenTop, MemoryVars, Vq};
+use super::weights::{Rng, init};
+use super::{MemoryConfig, MemoryHook, MemoryWeights, NamedTensors};
+use crate::model::generate::prefill;
+use crate::model::gguf::GgufFile;
+use crate::model::kv_cache::KvCache;
+use crate::model::llama::{Model, Row};
+
+pub(crate) const VOCAB: usize = 64;
+const D: usize = 32;
+const LAYERS: usize = 3;
+
+/// Writes a tiny llama GGUF (Q8_0 matrices) to `path`; returns its weights dequantized.
+pub(crate) fn tiny_gguf(path: &std::path::Path, seed: u64) -> HashMap<String, Tensor> {
+    let (ffn, heads, kv_heads) = (64, 4, 2);
+    let mut rng = Rng::new(seed);
+    let mut q = Vec::new();
+    let mut add = |name: String, shape: Vec<usize>, scale: f32, offset: f32| {
+        let n: usize = shape.iter().product();
+        let data: Vec<f32> = (0..n)
+            .map(|_| (rng.uniform() * 2.0 - 1.0) * scale + offset)
+            .collect();
+        let t = Tensor::from_vec(data, shape.as_slice(), &Device::Cpu).unwrap();
+        let ty = if shape.len() == 1 {
+            GgmlDType::F32
+        } else {
+            GgmlDType::Q8_0
+        };
+        q.push((name, QTensor::quantize(&t, ty).unwrap()));
+    };
+    add("token_embd.weight".into(), vec![VOCAB, D], 1.0, 0.0);
+    add("output_norm.weight".into(), vec![D], 0.2, 1.0);
+    for i in 0..LAYERS {
+        let n = |s: &str| format!("blk.{i}.{s}");
+        add(n("attn_norm.weight"), vec![D], 0.2, 1.0);
+        add(n("attn_q.weight"), vec![D, D], 0.3, 0.0);
+        add(n("attn_k.weight"), vec![kv_heads * D / heads, D], 0.3, 0.0);
+        add(n("attn_v.weight"), vec![kv_heads * D / heads, D], 0.3, 0.0);
+        add(n("attn_output.weight"), vec![D, D], 0.2, 0.0);
+        add(n("ffn_norm.weight"), vec![D], 0.2, 1.0);
+        add(n("ffn_gate.weight"), vec![ffn, D], 0.3, 0.0);
+        add(n("ffn_up.weight"), vec![ffn, D], 0.3, 0.0);
+        add(n("ffn_down.weight"), vec![D, ffn], 0.2, 0.0);
+    }
+    let tokens = Value::Array((0..VOCAB).map(|i| Value::String(format!("t{i}"))).collect());
+    let meta: Vec<(&str, Value)> = vec![
+        ("general.architecture", Value::String("llama".into())),
+        ("llama.block_count", Value::U32(LAYERS as u32)),
+        ("llama.embedding_length", Value::U32(D as u32)),
+        ("llama.feed_forward_length", Value::U32(ffn as u32)),
+        ("llama.attention.head_count", Value::U32(heads as u32)),
+        ("llama.attention.head_count_kv", Value::U32(kv_heads as u32)),
+        ("llama.rope.freq_base", Value::F32(10_000.0)),
+        ("llama.attention.layer_norm_rms_epsilon", Value::F32(1e-5)),
+        ("llama.context_length", Value::U32(256)),
+        ("tokenizer.ggml.tokens", tokens),
+    ];
+    let meta: Vec<(&str, &Value)> = meta.iter().map(|(k, v)| (*k, v)).collect();
+    let tensors: Vec<(&str, &QTensor)> = q.iter().map(|(n, t)| (n.as_str(), t)).collect();
+    let mut f = std::fs::File::create(path).unwrap();
+    gguf_file::write(&mut f, &meta, &tensors).unwrap();
+    q.iter()
+        .map(|(n, t)| (n.clone(), t.dequantize(&Device::Cpu).unwrap()))
+        .collect()
+}
+
+pub(crate) fn tiny_cfg() -> MemoryConfig {
+    MemoryConfig {
+        layers: vec![1, 2],
+        hidden: D,
+        slots: 4,
+        units: 16,
+        unit_dim: 8,
+        key_dim: 8,
+    }
+}
+
+/// Init weights with the zero tensors (w_o, g_o, b_o, b_up) made random, so that the
+/// memory changes the output.
+fn live_weights(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
+    let mut rng = Rng::new(seed ^ 0xABCD);
+    init(cfg, seed)
+        .into_iter()
+        .map(|(n, s, mut v)| {
+            if v.iter().all(|&x| x == 0.0) {
+                v.iter_mut().for_each(|x| *x = rng.normal() * 0.3);
+            }
+            (n, s, v)
+        })
+        .collect()
+}
+
+/// Logits of every plan row (from the marker on) with `hook`, feeding one row at a time.
+fn plan_logits(
+    model: &Model,
+    tokens: &[u32],
+    prompt_len: usize,
+    hook: &mut dyn crate::model::llama::BlockHook,
+) -> Vec<Vec<f32>> {
+    let mut scratch = model.scratch(16, 1);
+    let mut cache = KvCache::new(model.config(), tokens.len());
+    prefill(model, &mut scratch, &mut cache, &tokens[..prompt_len], hook).unwrap();
+    let mut out = Vec::new();
+    for &t in &tokens[prompt_len..tokens.len() - 1] {
+        let row = [Row { seq: 0, token: t }];
+        model
+            .forward(&mut scratch, &row, &mut [&mut cache], hook, true)
+            .unwrap();
+        out.push(scratch.logits().to_vec());
+    }
+    out
+}
+
+fn example() -> (Vec<u32>, usize) {
+    let tokens: Vec<u32> = (0..20u32).map(|i| (i * 37 + 5) % VOCAB as u32).collect();
+    (tokens, 13)
+}
+
+#[test]
+fn identity_at_initialization() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    tiny_gguf(&path, 3);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    cfg.check(model.config().layers).unwrap();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 11)).unwrap();
+    let (tokens, w_len) = example();
+    let base = plan_logits(&model, &tokens, w_len, &mut ());
+    let mut hook = MemoryHook::new(&w, 1, 32);
+    hook.begin(0, w_len).unwrap();
+    let with = plan_logits(&model, &tokens, w_len, &mut hook);
+    hook.check().unwrap();
+    assert_eq!(base, with);
+    // And live weights do change them.
+    let live = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 11)).unwrap();
+    let mut hook = MemoryHook::new(&live, 1, 32);
+    hook.begin(0, w_len).unwrap();
+    assert_ne!(base, plan_logits(&model, &tokens, w_len, &mut hook));
+}
+
+#[test]
+fn hook_matches_the_training_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    let t = tiny_gguf(&path, 5);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    let tensors = live_weights(&cfg, 21);
+    let w = MemoryWeights::from_tensors(cfg.clone(), &tensors).unwrap();
+    let (tokens, w_len) = example();
+    let mut hook = MemoryHook::new(&w, 1, 32);
+    hook.begin(0, w_len).unwrap();
+    let got = plan_logits(&model, &tokens, w_len, &mut hook);
+    let base = plan_logits(&model, &tokens, w_len, &mut ());
+
+    let mut scratch = model.scratch(16, 1);
+    let f = graph::extract(&model, &mut scratch, &cfg, &tokens, w_len).unwrap();
+    let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32).unwrap();
+    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32).unwrap();
+    let (losses, logits) = graph::forward(&top, &vars, &f, Vq::StraightThrough).unwrap();
+    let want: Vec<Vec<f32>> = logits.to_vec2().unwrap();
+    // Same codes in both paths.
+    assert_eq!(losses.written[1].codes, hook.codes(0, 1));
+    // The backbone quantizes activations to 8 bits; the graph runs in f32. The memory's
+    // effect (with − base) must agree far beyond that noise.
+    let (mut err, mut effect) = (0f32, 0f32);
+    for ((a, b), z) in got.iter().zip(&want).zip(&base) {
+        for ((x, y), z) in a.iter().zip(b).zip(z) {
+            err = err.max((x - y).abs());
+            effect = effect.max((x - z).abs());
+        }
+    }
+    assert!(effect > 0.5, "memory effect {effect}");
+    assert!(
+        err < 0.05 * effect,
+        "graph vs hook: {err} (effect {effect})"
+    );
+}
+
+#[test]
+fn gradients_match_finite_differences() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    let t = tiny_gguf(&path, 8);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    let tensors = live_weights(&cfg, 4);
+    let (tokens, w_len) = example();
+    let mut scratch = model.scratch(16, 1);
+    let f = graph::extract(&model, &mut scratch, &cfg, &tokens, w_len).unwrap();
+    let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F64).unwrap();
+    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F64).unwrap();
+    let loss = |v: &MemoryVars| -> Tensor {
+        let (l, _) = graph::forward(&top, v, &f, Vq::Constant).unwrap();
+        (l.ce + (l.vq * 0.5).unwrap()).unwrap()
+    };
+    let grads = loss(&vars).backward().unwrap();
+    let mut rng = Rng::new(99);
+    let eps = 1e-5;
+    for (name, var) in &vars.vars {
+        let grad: Vec<f64> = grads
+            .get(var)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        for _ in 0..4 {
+            let j = rng.below(base.len());
+            let at = |delta: f64| -> f64 {
+                let mut v = base.clone();
+                v[j] += delta;
+                var.set(&Tensor::from_vec(v, var.as_tensor().shape(), &Device::Cpu).unwrap())
+                    .unwrap();
+                loss(&vars).to_scalar::<f64>().unwrap()
+            };
+            let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+            at(0.0);
+            let tol = 1e-6 + 1e-4 * fd.abs().max(grad[j].abs());
+            assert!(
+                (fd - grad[j]).abs() < tol,
+                "{name}[{j}]: fd {fd} vs autograd {}",
+                grad[j]
+            );
+        }
+    }
+}

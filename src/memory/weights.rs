@@ -1,0 +1,363 @@
+//! The parameters of a memory module and its procedure-book: seeded initialization (zero
+//! output projections, so the extended model starts as the base model), and a safetensors
+//! file memory-mapped at load whose f32 data the inference path borrows in place.
+
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::Path;
+
+use memmap2::Mmap;
+use safetensors::{Dtype, SafeTensors};
+
+use super::{MemoryConfig, MemoryError, NamedTensors};
+
+/// A small deterministic generator (SplitMix64) so that a seed fixes an initialization
+/// on every machine.
+#[derive(Debug, Clone)]
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    /// Standard normal (Box-Muller).
+    pub fn normal(&mut self) -> f32 {
+        let u = self.uniform().max(1e-7);
+        let v = self.uniform();
+        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+    }
+
+    /// Uniform index below `n` (n > 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+/// The initial values of every tensor of `cfg` (in [`MemoryConfig::tensors`] order).
+/// Output projections `w_o` and the read gate are zero, so the read adds exactly zero.
+pub fn init(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
+    let mut rng = Rng::new(seed);
+    let std_in = 1.0 / (cfg.hidden as f32).sqrt();
+    cfg.tensors()
+        .into_iter()
+        .map(|(name, shape)| {
+            let n: usize = shape.iter().product();
+            let kind = name.rsplit('.').next().unwrap_or("");
+            let scale = match kind {
+                "slots" | "book" => 1.0,
+                "w_qw" | "w_kw" | "w_vw" | "w_up" | "w_qr" | "w_kr" => std_in,
+                _ => 0.0,
+            };
+            let data = (0..n).map(|_| rng.normal() * scale).collect();
+            (name, shape, data)
+        })
+        .collect()
+}
+
+/// Where one memory layer's tensors lie in the f32 data.
+#[derive(Debug, Clone)]
+struct LayerRanges {
+    slots: Range<usize>,
+    w_qw: Range<usize>,
+    w_kw: Range<usize>,
+    w_vw: Range<usize>,
+    w_up: Range<usize>,
+    b_up: Range<usize>,
+    w_qr: Range<usize>,
+    w_kr: Range<usize>,
+    g_o: Range<usize>,
+    b_o: Range<usize>,
+    w_o: Range<usize>,
+}
+
+/// One memory layer's parameters, borrowed (matrices row-major, `in × out`).
+#[derive(Debug, Clone, Copy)]
+pub struct Layer<'a> {
+    pub slots: &'a [f32],
+    pub w_qw: &'a [f32],
+    pub w_kw: &'a [f32],
+    pub w_vw: &'a [f32],
+    pub w_up: &'a [f32],
+    pub b_up: &'a [f32],
+    pub w_qr: &'a [f32],
+    pub w_kr: &'a [f32],
+    pub g_o: &'a [f32],
+    pub b_o: &'a [f32],
+    pub w_o: &'a [f32],
+}
+
+enum Data {
+    /// A safetensors file; the f32 data starts at byte `start`.
+    Mapped {
+        map: Mmap,
+        start: usize,
+    },
+    Owned(Vec<f32>),
+}
+
+/// The memory module's parameters and the procedure-book, mapped from a file or owned.
+pub struct MemoryWeights {
+    cfg: MemoryConfig,
+    data: Data,
+    layers: Vec<LayerRanges>,
+    book: Range<usize>,
+}
+
+impl MemoryWeights {
+    /// Takes tensors by name (f32, row-major), checking that every one of `cfg` is there
+    /// with its shape.
+    pub fn from_tensors(
+        cfg: MemoryConfig,
+        tensors: &[(String, Vec<usize>, Vec<f32>)],
+    ) -> Result<Self, MemoryError> {
+        let mut data = Vec::new();
+        let mut at = HashMap::new();
+        for (name, shape, values) in tensors {
+            if shape.iter().product::<usize>() != values.len() {
+                return Err(MemoryError::Config(format!(
+                    "tensor {name}: shape {shape:?} but {} values",
+                    values.len()
+                )));
+            }
+            at.insert(
+                name.clone(),
+                (shape.clone(), data.len()..data.len() + values.len()),
+            );
+            data.extend_from_slice(values);
+        }
+        Self::place(cfg, Data::Owned(data), &at, "(in memory)")
+    }
+
+    /// Maps a safetensors file written by [`MemoryWeights::save`] (or the trainer).
+    pub fn open(cfg: MemoryConfig, path: &Path) -> Result<Self, MemoryError> {
+        let file = path.display().to_string();
+        let err = |msg: String| MemoryError::Weights {
+            file: file.clone(),
+            msg,
+        };
+        let f = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
+        // SAFETY: the file is opened read-only; a bundle is not modified while in use.
+        let map = unsafe { Mmap::map(&f) }.map_err(|e| err(e.to_string()))?;
+        let (header, meta) = SafeTensors::read_metadata(&map).map_err(|e| err(e.to_string()))?;
+        let start = 8 + header;
+        if !(map.as_ptr() as usize + start).is_multiple_of(4) {
+            return Err(err("tensor data is not 4-byte aligned".into()));
+        }
+        let mut at = HashMap::new();
+        for (name, info) in meta.tensors() {
+            if info.dtype != Dtype::F32 {
+                return Err(err(format!("tensor {name} is {:?}, not F32", info.dtype)));
+            }
+            let (a, b) = info.data_offsets;
+            if !a.is_multiple_of(4) || !b.is_multiple_of(4) || start + b > map.len() {
+                return Err(err(format!("tensor {name} has bad offsets {a}..{b}")));
+            }
+            at.insert(name, (info.shape.clone(), a / 4..b / 4));
+        }
+        Self::place(cfg, Data::Mapped { map, start }, &at, &file)
+    }
+
+    fn place(
+        cfg: MemoryConfig,
+        data: Data,
+        at: &HashMap<String, (Vec<usize>, Range<usize>)>,
+        file: &str,
+    ) -> Result<Self, MemoryError> {
+        let mut ranges = HashMap::new();
+        for (name, shape) in cfg.tensors() {
+            let Some((have, r)) = at.get(&name) else {
+                return Err(MemoryError::Weights {
+                    file: file.into(),
+                    msg: format!("tensor {name} is missing"),
+                });
+            };
+            if *have != shape {
+                return Err(MemoryError::Weights {
+                    file: file.into(),
+                    msg: format!("tensor {name} has shape {have:?}, the config wants {shape:?}"),
+                });
+            }
+            ranges.insert(name, r.clone());
+        }
+        let get = |n: String| ranges[&n].clone();
+        let layers = (0..cfg.layers.len())
+            .map(|i| {
+                let g = |s: &str| get(format!("mem.{i}.{s}"));
+                LayerRanges {
+                    slots: g("slots"),
+                    w_qw: g("w_qw"),
+                    w_kw: g("w_kw"),
+                    w_vw: g("w_vw"),
+                    w_up: g("w_up"),
+                    b_up: g("b_up"),
+                    w_qr: g("w_qr"),
+                    w_kr: g("w_kr"),
+                    g_o: g("g_o"),
+                    b_o: g("b_o"),
+                    w_o: g("w_o"),
+                }
+            })
+            .collect();
+        let book = get("book".into());
+        Ok(Self {
+            cfg,
+            data,
+            layers,
+            book,
+        })
+    }
+
+    pub fn config(&self) -> &MemoryConfig {
+        &self.cfg
+    }
+
+    fn floats(&self) -> &[f32] {
+        match &self.data {
+            Data::Owned(v) => v,
+            Data::Mapped { map, start } => {
+                let bytes = &map[*start..];
+                // SAFETY: alignment was checked at open; every bit pattern is an f32.
+                let (pre, floats, _) = unsafe { bytes.align_to::<f32>() };
+                debug_assert!(pre.is_empty());
+                floats
+            }
+        }
+    }
+
+    /// Memory layer `i` (an index into `config().layers`).
+    pub fn layer(&self, i: usize) -> Layer<'_> {
+        let (f, r) = (self.floats(), &self.layers[i]);
+        Layer {
+            slots: &f[r.slots.clone()],
+            w_qw: &f[r.w_qw.clone()],
+            w_kw: &f[r.w_kw.clone()],
+            w_vw: &f[r.w_vw.clone()],
+            w_up: &f[r.w_up.clone()],
+            b_up: &f[r.b_up.clone()],
+            w_qr: &f[r.w_qr.clone()],
+            w_kr: &f[r.w_kr.clone()],
+            g_o: &f[r.g_o.clone()],
+            b_o: &f[r.b_o.clone()],
+            w_o: &f[r.w_o.clone()],
+        }
+    }
+
+    /// The procedure-book C, K × d.
+    pub fn book(&self) -> &[f32] {
+        &self.floats()[self.book.clone()]
+    }
+
+    /// Every tensor by name with its shape and values (to save or to resume training).
+    pub fn tensors(&self) -> NamedTensors {
+        let f = self.floats();
+        let mut out = Vec::new();
+        for (i, r) in self.layers.iter().enumerate() {
+            for (name, range) in [
+                ("slots", &r.slots),
+                ("w_qw", &r.w_qw),
+                ("w_kw", &r.w_kw),
+                ("w_vw", &r.w_vw),
+                ("w_up", &r.w_up),
+                ("b_up", &r.b_up),
+                ("w_qr", &r.w_qr),
+                ("w_kr", &r.w_kr),
+                ("g_o", &r.g_o),
+                ("b_o", &r.b_o),
+                ("w_o", &r.w_o),
+            ] {
+                out.push((format!("mem.{i}.{name}"), range.clone()));
+            }
+        }
+        out.push(("book".into(), self.book.clone()));
+        let shapes: HashMap<String, Vec<usize>> = self.cfg.tensors().into_iter().collect();
+        out.into_iter()
+            .map(|(n, r)| {
+                let shape = shapes[&n].clone();
+                (n, shape, f[r].to_vec())
+            })
+            .collect()
+    }
+
+    /// Writes every tensor as f32 safetensors.
+    pub fn save(&self, path: &Path) -> Result<(), MemoryError> {
+        save_tensors(&self.tensors(), path)
+    }
+}
+
+/// Writes named f32 tensors as a safetensors file.
+pub fn save_tensors(
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    path: &Path,
+) -> Result<(), MemoryError> {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .map(|(n, shape, v)| {
+            // SAFETY: reinterpreting f32 values as their little-endian bytes.
+            let (_, bytes, _) = unsafe { v.align_to::<u8>() };
+            safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), bytes)
+                .map(|t| (n.clone(), t))
+        })
+        .collect::<Result<_, _>>()
+        .map_err(|e| MemoryError::Weights {
+            file: path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+    safetensors::serialize_to_file(views, None, path).map_err(|e| MemoryError::Weights {
+        file: path.display().to_string(),
+        msg: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> MemoryConfig {
+        MemoryConfig {
+            layers: vec![1, 2],
+            hidden: 16,
+            slots: 3,
+            units: 8,
+            unit_dim: 4,
+            key_dim: 4,
+        }
+    }
+
+    #[test]
+    fn save_and_map_round_trip() {
+        let t = init(&cfg(), 7);
+        let w = MemoryWeights::from_tensors(cfg(), &t).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("memory.safetensors");
+        w.save(&path).unwrap();
+        let m = MemoryWeights::open(cfg(), &path).unwrap();
+        assert_eq!(m.tensors(), w.tensors());
+        assert_eq!(m.layer(1).w_vw, w.layer(1).w_vw);
+        assert!(m.layer(0).w_o.iter().all(|&v| v == 0.0));
+        // A config that wants other shapes is refused, naming the tensor.
+        let mut other = cfg();
+        other.slots = 4;
+        let e = MemoryWeights::open(other, &path).err().unwrap().to_string();
+        assert!(e.contains("mem.0.slots"), "{e}");
+    }
+
+    #[test]
+    fn init_is_seeded() {
+        assert_eq!(init(&cfg(), 1), init(&cfg(), 1));
+        assert_ne!(init(&cfg(), 1), init(&cfg(), 2));
+    }
+}
