@@ -15,9 +15,10 @@ use crate::model::llama::{Config, RopeStyle};
 /// What the backbone computes once per example (without memory), and the targets.
 #[derive(Debug, Clone)]
 pub struct Features {
-    /// Prompt rows before the plan marker: W.
-    pub prompt_len: usize,
-    /// Per memory layer: the prompt's hidden states after that block (W × D).
+    /// Position of the plan marker: W prompt positions come before it.
+    pub plan_start: usize,
+    /// Per memory layer: the hidden states after that block of the prompt rows that write
+    /// memory (those after the shared prefix, if any; rows × D).
     pub prompt: Vec<Vec<f32>>,
     /// The plan rows (the marker and the plan tokens but the last; P rows) after the first
     /// memory layer's block, before its memory read (P × D).
@@ -369,7 +370,7 @@ pub fn forward(
     vq_mode: Vq,
 ) -> Result<(Losses, Tensor), MemoryError> {
     let (cfg, dev, dt) = (&mem.cfg, &Device::Cpu, mem.dtype);
-    let (d, a, w) = (cfg.hidden, cfg.key_dim, f.prompt_len);
+    let (d, a, w) = (cfg.hidden, cfg.key_dim, f.plan_start);
     let p = f.targets.len();
     let mut x = Tensor::from_vec(f.plan.clone(), (p, d), dev)?.to_dtype(dt)?;
     let mut vq_loss = Tensor::zeros((), dt, dev)?;
@@ -385,7 +386,8 @@ pub fn forward(
         let Some(i) = cfg.slot_of(b) else { continue };
         // Write: U = softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up);
         // M = g⊙U + (1−g)⊙E.
-        let hn = norm(&Tensor::from_vec(f.prompt[i].clone(), (w, d), dev)?.to_dtype(dt)?)?;
+        let rows = f.prompt[i].len() / d;
+        let hn = norm(&Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?)?;
         let slots = mem.v(i, "slots");
         let qw = norm(slots)?.matmul(mem.v(i, "w_qw"))?;
         let kw = hn.matmul(mem.v(i, "w_kw"))?;
@@ -463,7 +465,7 @@ fn softmax_last(x: &Tensor) -> Result<Tensor, MemoryError> {
 /// Records, without changing anything, what [`Features`] needs from a base forward pass.
 struct Record<'a> {
     cfg: &'a MemoryConfig,
-    prompt_len: usize,
+    plan_start: usize,
     d: usize,
     prompt: Vec<Vec<f32>>,
     plan: Vec<f32>,
@@ -475,7 +477,7 @@ impl crate::model::llama::BlockHook for Record<'_> {
             return;
         };
         for (info, x) in rows.iter().zip(h.chunks_exact(self.d)) {
-            if info.pos < self.prompt_len {
+            if info.pos < self.plan_start {
                 self.prompt[i].extend_from_slice(x);
             } else if i == 0 {
                 self.plan.extend_from_slice(x);
@@ -484,54 +486,66 @@ impl crate::model::llama::BlockHook for Record<'_> {
     }
 }
 
-/// Runs `tokens` (the prompt's `prompt_len` tokens before the plan marker, then the marker
-/// and the plan) through the base model once and keeps the [`Features`] of the example:
-/// the plan rows are `tokens[prompt_len..len-1]`, their targets `tokens[prompt_len+1..]`.
+/// Runs an example through the base model once and keeps its [`Features`]. `tokens` is the
+/// whole example: the prompt's `plan_start` tokens before the plan marker, the marker, the
+/// plan. The plan rows are `tokens[plan_start..len-1]`, their targets
+/// `tokens[plan_start+1..]`. If `prefix` (the domain knowledge, computed once) is given,
+/// `tokens` must start with its tokens; they are not run again and do not write memory.
 pub fn extract(
     model: &crate::model::llama::Model,
     scratch: &mut crate::model::llama::Scratch,
     cfg: &MemoryConfig,
+    prefix: Option<&std::sync::Arc<crate::model::kv_cache::Prefix>>,
     tokens: &[u32],
-    prompt_len: usize,
+    plan_start: usize,
 ) -> Result<Features, MemoryError> {
     use crate::model::kv_cache::KvCache;
-    if prompt_len == 0 || prompt_len + 2 > tokens.len() {
+    let from = prefix.map_or(0, |p| p.len());
+    if from >= plan_start || plan_start + 2 > tokens.len() {
         return Err(MemoryError::Hook(format!(
-            "example of {} tokens with a prompt of {prompt_len}: need a prompt, a marker and \
-             at least one plan token",
+            "example of {} tokens, plan marker at {plan_start}, prefix of {from}: need prompt \
+             tokens after the prefix, a marker and at least one plan token",
             tokens.len()
         )));
     }
+    if prefix.is_some_and(|p| p.tokens() != &tokens[..from]) {
+        return Err(MemoryError::Hook(
+            "the example does not start with the prefix".into(),
+        ));
+    }
     let mc = model.config();
-    let inputs = &tokens[..tokens.len() - 1];
+    let inputs = &tokens[from..tokens.len() - 1];
     let mut rec = Record {
         cfg,
-        prompt_len,
+        plan_start,
         d: mc.hidden,
         prompt: vec![Vec::new(); cfg.layers.len()],
         plan: Vec::new(),
     };
-    let mut cache = KvCache::new(mc, inputs.len());
+    let mut cache = match prefix {
+        Some(p) => KvCache::with_prefix(mc, p.clone(), inputs.len()),
+        None => KvCache::new(mc, inputs.len()),
+    };
     crate::model::generate::prefill(model, scratch, &mut cache, inputs, &mut rec)
         .map_err(|e| MemoryError::Hook(e.to_string()))?;
     let kvd = mc.kv_dim();
     let kv = (cfg.layers[0] + 1..mc.layers)
         .map(|b| {
             let (mut k, mut v) = (Vec::new(), Vec::new());
-            for (ks, vs) in cache.segments(b, prompt_len) {
+            for (ks, vs) in cache.segments(b, plan_start) {
                 k.extend_from_slice(ks);
                 v.extend_from_slice(vs);
             }
-            k.truncate(prompt_len * kvd);
-            v.truncate(prompt_len * kvd);
+            k.truncate(plan_start * kvd);
+            v.truncate(plan_start * kvd);
             (k, v)
         })
         .collect();
     Ok(Features {
-        prompt_len,
+        plan_start,
         prompt: rec.prompt,
         plan: rec.plan,
         kv,
-        targets: tokens[prompt_len + 1..].to_vec(),
+        targets: tokens[plan_start + 1..].to_vec(),
     })
 }

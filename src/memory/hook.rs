@@ -9,7 +9,9 @@ use crate::model::llama::{BlockHook, RowInfo};
 
 /// One sequence's memory: its prompt rows and, once written, M, R and the read keys.
 struct Seq {
-    /// Position of the plan marker: rows before it write, rows from it read.
+    /// Rows at positions `write_from..plan_start` write memory; rows from `plan_start` on
+    /// read it; rows before `write_from` (a shared prefix) do neither.
+    write_from: usize,
     plan_start: usize,
     /// Prompt rows seen, per memory layer.
     seen: Vec<usize>,
@@ -55,6 +57,7 @@ impl<'w> MemoryHook<'w> {
         let c = w.config();
         let (d, s, a, l) = (c.hidden, c.slots, c.key_dim, c.layers.len());
         let seq = || Seq {
+            write_from: 0,
             plan_start: 0,
             seen: vec![0; l],
             written: vec![false; l],
@@ -86,12 +89,18 @@ impl<'w> MemoryHook<'w> {
         }
     }
 
-    /// Starts sequence `seq` over: its prompt is the `plan_start` tokens before the plan
-    /// marker (the marker's row is the first to read memory).
-    pub fn begin(&mut self, seq: usize, plan_start: usize) -> Result<(), MemoryError> {
-        if plan_start == 0 || plan_start > self.max_prompt {
+    /// Starts sequence `seq` over: the prompt tokens at positions `write_from..plan_start`
+    /// write memory (`write_from` is the length of a shared, cached prefix, or 0); the plan
+    /// marker at `plan_start` and every row after it read memory.
+    pub fn begin(
+        &mut self,
+        seq: usize,
+        write_from: usize,
+        plan_start: usize,
+    ) -> Result<(), MemoryError> {
+        if write_from >= plan_start || plan_start - write_from > self.max_prompt {
             return Err(MemoryError::Hook(format!(
-                "prompt of {plan_start} tokens; this hook holds 1..={}",
+                "prompt rows {write_from}..{plan_start}; this hook holds 1..={} rows",
                 self.max_prompt
             )));
         }
@@ -99,6 +108,7 @@ impl<'w> MemoryHook<'w> {
             .seqs
             .get_mut(seq)
             .ok_or_else(|| MemoryError::Hook(format!("no sequence {seq}")))?;
+        st.write_from = write_from;
         st.plan_start = plan_start;
         st.seen.fill(0);
         st.written.fill(false);
@@ -111,7 +121,7 @@ impl<'w> MemoryHook<'w> {
         match self.incomplete {
             Some(seq) => Err(MemoryError::Hook(format!(
                 "sequence {seq} read memory before all its prompt rows passed the hook \
-                 (a cached prefix skips the hook: give the hook the whole prompt)"
+                 (begin it with write_from = the length of its cached prefix)"
             ))),
             None => Ok(()),
         }
@@ -124,7 +134,8 @@ impl<'w> MemoryHook<'w> {
 
     fn write(&mut self, seq: usize, i: usize) {
         let c = self.w.config();
-        let (d, s, a, t) = (c.hidden, c.slots, c.key_dim, self.seqs[seq].plan_start);
+        let st = &self.seqs[seq];
+        let (d, s, a, t) = (c.hidden, c.slots, c.key_dim, st.plan_start - st.write_from);
         let lw = self.w.layer(i);
         let (st, wk) = (&mut self.seqs[seq], &mut self.work);
         // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw
@@ -206,13 +217,17 @@ impl BlockHook for MemoryHook<'_> {
             let Some(st) = self.seqs.get_mut(info.seq) else {
                 continue;
             };
+            if info.pos < st.write_from {
+                continue;
+            }
             if info.pos < st.plan_start {
-                st.prompt[i][info.pos * d..(info.pos + 1) * d].copy_from_slice(x);
+                let at = info.pos - st.write_from;
+                st.prompt[i][at * d..(at + 1) * d].copy_from_slice(x);
                 st.seen[i] += 1;
                 continue;
             }
             if !st.written[i] {
-                if st.seen[i] != st.plan_start {
+                if st.seen[i] != st.plan_start - st.write_from {
                     self.incomplete = Some(info.seq);
                 }
                 self.write(info.seq, i);

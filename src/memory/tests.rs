@@ -100,16 +100,29 @@ fn live_weights(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
         .collect()
 }
 
-/// Logits of every plan row (from the marker on) with `hook`, feeding one row at a time.
+/// Logits of every plan row (from the marker on) with `hook`, feeding one row at a time;
+/// the first `from` tokens are a prefix computed without the hook and shared.
 fn plan_logits(
     model: &Model,
     tokens: &[u32],
+    from: usize,
     prompt_len: usize,
     hook: &mut dyn crate::model::llama::BlockHook,
 ) -> Vec<Vec<f32>> {
     let mut scratch = model.scratch(16, 1);
     let mut cache = KvCache::new(model.config(), tokens.len());
-    prefill(model, &mut scratch, &mut cache, &tokens[..prompt_len], hook).unwrap();
+    if from > 0 {
+        prefill(model, &mut scratch, &mut cache, &tokens[..from], &mut ()).unwrap();
+        cache = KvCache::with_prefix(model.config(), cache.freeze(), tokens.len());
+    }
+    prefill(
+        model,
+        &mut scratch,
+        &mut cache,
+        &tokens[from..prompt_len],
+        hook,
+    )
+    .unwrap();
     let mut out = Vec::new();
     for &t in &tokens[prompt_len..tokens.len() - 1] {
         let row = [Row { seq: 0, token: t }];
@@ -137,17 +150,17 @@ fn identity_at_initialization() {
     cfg.check(model.config().layers).unwrap();
     let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 11)).unwrap();
     let (tokens, w_len) = example();
-    let base = plan_logits(&model, &tokens, w_len, &mut ());
+    let base = plan_logits(&model, &tokens, 0, w_len, &mut ());
     let mut hook = MemoryHook::new(&w, 1, 32);
-    hook.begin(0, w_len).unwrap();
-    let with = plan_logits(&model, &tokens, w_len, &mut hook);
+    hook.begin(0, 0, w_len).unwrap();
+    let with = plan_logits(&model, &tokens, 0, w_len, &mut hook);
     hook.check().unwrap();
     assert_eq!(base, with);
     // And live weights do change them.
     let live = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 11)).unwrap();
     let mut hook = MemoryHook::new(&live, 1, 32);
-    hook.begin(0, w_len).unwrap();
-    assert_ne!(base, plan_logits(&model, &tokens, w_len, &mut hook));
+    hook.begin(0, 0, w_len).unwrap();
+    assert_ne!(base, plan_logits(&model, &tokens, 0, w_len, &mut hook));
 }
 
 #[test]
@@ -162,12 +175,12 @@ fn hook_matches_the_training_graph() {
     let w = MemoryWeights::from_tensors(cfg.clone(), &tensors).unwrap();
     let (tokens, w_len) = example();
     let mut hook = MemoryHook::new(&w, 1, 32);
-    hook.begin(0, w_len).unwrap();
-    let got = plan_logits(&model, &tokens, w_len, &mut hook);
-    let base = plan_logits(&model, &tokens, w_len, &mut ());
+    hook.begin(0, 0, w_len).unwrap();
+    let got = plan_logits(&model, &tokens, 0, w_len, &mut hook);
+    let base = plan_logits(&model, &tokens, 0, w_len, &mut ());
 
     let mut scratch = model.scratch(16, 1);
-    let f = graph::extract(&model, &mut scratch, &cfg, &tokens, w_len).unwrap();
+    let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, w_len).unwrap();
     let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32).unwrap();
     let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32).unwrap();
     let (losses, logits) = graph::forward(&top, &vars, &f, Vq::StraightThrough).unwrap();
@@ -201,7 +214,7 @@ fn gradients_match_finite_differences() {
     let tensors = live_weights(&cfg, 4);
     let (tokens, w_len) = example();
     let mut scratch = model.scratch(16, 1);
-    let f = graph::extract(&model, &mut scratch, &cfg, &tokens, w_len).unwrap();
+    let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, w_len).unwrap();
     let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F64).unwrap();
     let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F64).unwrap();
     let loss = |v: &MemoryVars| -> Tensor {
