@@ -5,6 +5,9 @@
 //! feedback → banks. Each module owns one step; `main.rs` only wires them to the CLI.
 
 pub mod assets;
+pub mod bundle;
 pub mod memory;
 pub mod model;
 pub mod pddl;
+pub mod prompt;
+pub mod train;

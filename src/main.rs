@@ -10,7 +10,7 @@ use nesypr::model::gguf::{GgufFile, Summary};
 use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
-use nesypr::pddl;
+use nesypr::{bundle, pddl, train};
 
 #[derive(Parser)]
 #[command(
@@ -42,6 +42,43 @@ enum Command {
         chat: bool,
         #[arg(long, default_value_t = 128)]
         max_tokens: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Train a memory module and procedure-book on a domain's train problems into a
+    /// bundle (models/NAME/ beside the config).
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        /// Bundle folder (default: beside the config, named after it).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue from the bundle folder's checkpoint/.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Greedy plans from a bundle on a split, scored with the validator (CSR, CGC, Exe).
+    Score {
+        /// The bundle folder.
+        #[arg(long)]
+        bundle: PathBuf,
+        /// `test` or `train`: the folder named in the training config.
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Score the base model alone, without the bundle's memory.
+        #[arg(long)]
+        no_memory: bool,
+        /// At most this many problems per domain.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        /// Write the figures into the bundle's manifest.
+        #[arg(long)]
+        record: bool,
+        /// Print every generated plan.
+        #[arg(long)]
+        verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
@@ -124,6 +161,93 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 (end - prefilled).as_secs_f64(),
                 out.stop
             );
+        }
+        Command::Train {
+            config,
+            out,
+            resume,
+        } => {
+            let r = train::train(&config, out.as_deref(), resume)?;
+            let t = &r.manifest.training;
+            println!(
+                "{}: {} examples, {} steps in {:.0} s on {}; final ce {:.4}, vq {:.4}; {} of {} units used (perplexity {:.1}); fingerprint {}",
+                r.out.display(),
+                t.examples,
+                t.steps,
+                t.wall_s,
+                t.machine,
+                t.final_ce,
+                t.final_vq,
+                t.units_used,
+                r.manifest.memory.units,
+                t.unit_perplexity,
+                r.manifest.fingerprint
+            );
+        }
+        Command::Score {
+            bundle: dir,
+            split,
+            no_memory,
+            limit,
+            max_tokens,
+            record,
+            verbose,
+            threads,
+        } => {
+            let (b, gguf_path) = bundle::Bundle::open(&dir, None)?;
+            let cfg: train::TrainConfig = toml::from_str(&b.manifest.training.config)?;
+            let gguf = GgufFile::open(&gguf_path)?;
+            let tok = Tokenizer::from_gguf(&gguf)?;
+            let lm = Model::load(&gguf, threads)?;
+            let mut metrics = Vec::new();
+            println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
+            println!("| --- | --- | --- | --- | --- | --- |");
+            for d in &cfg.domains {
+                let folder = if split == "train" { &d.train } else { &d.test };
+                let w = (!no_memory).then_some(&b.weights);
+                let s = train::score::score_split(
+                    &lm,
+                    &tok,
+                    w,
+                    train::score::Split {
+                        domain: &d.domain,
+                        folder,
+                        limit,
+                        max_tokens,
+                    },
+                    &mut |p| {
+                        if verbose {
+                            eprintln!(
+                                "{} {} ({}/{} executable):\n{}",
+                                p.problem,
+                                if p.success { "SOLVED" } else { "failed" },
+                                p.executable,
+                                p.steps,
+                                p.plan
+                            );
+                        }
+                    },
+                )?;
+                let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
+                println!(
+                    "| {tag} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                    s.problems.len(),
+                    s.unsolvable.len(),
+                    s.csr(),
+                    s.cgc(),
+                    s.exe()
+                );
+                let mode = if no_memory { ".base" } else { "" };
+                metrics.push((format!("{tag}{mode}.csr"), s.csr()));
+                metrics.push((format!("{tag}{mode}.cgc"), s.cgc()));
+                metrics.push((format!("{tag}{mode}.exe"), s.exe()));
+                metrics.push((format!("{tag}{mode}.problems"), s.problems.len() as f64));
+            }
+            if record {
+                let mut m = b.manifest.clone();
+                m.metrics.extend(metrics);
+                m.write(&dir)?;
+            }
         }
         Command::Validate {
             domain,

@@ -1,0 +1,684 @@
+//! `nesypr train`: knowledge compilation (phase i). Train problems are labelled by the
+//! teacher (`label`), shown as prompts (`crate::prompt`, optionally renamed and shuffled
+//! for augmentation), run once through the frozen base model to keep their [`Features`],
+//! and the memory module is trained on them with candle's autograd: cross-entropy on the
+//! plan tokens + λ·Σ VQ loss (commitment β), AdamW, the procedure-book by EMA with dead
+//! units re-seeded. Checkpoints allow resuming; the result is a bundle (`crate::bundle`).
+
+pub mod label;
+pub mod score;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::{DType, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::bundle::{self, Base, Manifest, Training};
+use crate::memory::graph::{self, Features, FrozenTop, MemoryVars, Vq};
+use crate::memory::vq::Ema;
+use crate::memory::weights::{Rng, init, save_tensors};
+use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
+use crate::model::gguf::GgufFile;
+use crate::model::kv_cache::{KvCache, Prefix};
+use crate::model::llama::Model;
+use crate::model::tokenizer::Tokenizer;
+use crate::pddl::{Domain, GroundTask, Problem};
+use crate::prompt::{self, View};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{path}: {msg}")]
+    Config { path: PathBuf, msg: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Data(String),
+    #[error(transparent)]
+    Memory(#[from] MemoryError),
+    #[error(transparent)]
+    Bundle(#[from] bundle::BundleError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+/// The memory sizes of a training config (D comes from the base model).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Shape {
+    pub layers: Vec<usize>,
+    pub slots: usize,
+    pub units: usize,
+    pub unit_dim: usize,
+    pub key_dim: usize,
+}
+
+/// One domain's training data.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct DomainData {
+    /// The domain file, relative to the asset folder.
+    pub domain: String,
+    /// The folder of train problems, relative to the asset folder.
+    pub train: String,
+    /// Only these problem files of `train` (all `.pddl` files when empty).
+    #[serde(default)]
+    pub problems: Vec<String>,
+    /// The test folder `nesypr score` uses.
+    pub test: String,
+}
+
+/// Optimization settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Settings {
+    pub seed: u64,
+    pub steps: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// λ: weight of the summed VQ loss.
+    pub lambda: f64,
+    /// β: commitment weight inside the VQ loss.
+    pub beta: f64,
+    pub ema_decay: f32,
+    /// Units whose EMA count falls below this are re-seeded.
+    pub dead_below: f32,
+    /// Random views (renamed objects, shuffled facts) per problem besides the original.
+    pub augment: usize,
+    pub threads: usize,
+    pub checkpoint_every: usize,
+    /// The teacher's state limit per problem.
+    pub max_states: usize,
+}
+
+/// A training config: `models/NAME.toml`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub name: String,
+    /// Base GGUF, relative to the asset folder.
+    pub base: String,
+    pub domains: Vec<DomainData>,
+    pub memory: Shape,
+    pub train: Settings,
+}
+
+impl TrainConfig {
+    pub fn read(path: &Path) -> Result<(Self, String), TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|source| TrainError::Io {
+            path: path.into(),
+            source,
+        })?;
+        let cfg = toml::from_str(&text).map_err(|e| TrainError::Config {
+            path: path.into(),
+            msg: e.to_string(),
+        })?;
+        Ok((cfg, text))
+    }
+}
+
+/// A domain ready to prompt: parsed, with its knowledge prefix run once.
+pub struct PreparedDomain {
+    pub file: String,
+    pub domain: Domain,
+    pub prefix_tokens: Vec<u32>,
+    pub prefix: Arc<Prefix>,
+}
+
+/// Parses the domain and computes its knowledge prefix's keys and values.
+pub fn prepare_domain(
+    model: &Model,
+    tok: &Tokenizer,
+    file: &str,
+) -> Result<PreparedDomain, TrainError> {
+    let path = crate::assets::dir().join(file);
+    let domain = Domain::from_file(&path).map_err(|e| TrainError::Data(e.to_string()))?;
+    let prefix_tokens = tok
+        .encode(&prompt::domain_part(&domain))
+        .map_err(|e| TrainError::Data(e.to_string()))?;
+    let mut cache = KvCache::new(model.config(), prefix_tokens.len());
+    let mut scratch = model.scratch(64, 1);
+    crate::model::generate::prefill(model, &mut scratch, &mut cache, &prefix_tokens, &mut ())
+        .map_err(|e| TrainError::Data(e.to_string()))?;
+    Ok(PreparedDomain {
+        file: file.into(),
+        domain,
+        prefix_tokens,
+        prefix: cache.freeze(),
+    })
+}
+
+/// The `.pddl` files of a folder under the asset folder, sorted by name (numerically
+/// where names differ only in a number).
+pub fn problem_files(folder: &str, only: &[String]) -> Result<Vec<PathBuf>, TrainError> {
+    let dir = crate::assets::dir().join(folder);
+    let rd = std::fs::read_dir(&dir).map_err(|source| TrainError::Io {
+        path: dir.clone(),
+        source,
+    })?;
+    let mut files: Vec<PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "pddl"))
+        .filter(|p| {
+            only.is_empty()
+                || p.file_name()
+                    .is_some_and(|n| only.iter().any(|o| o.as_str() == n.to_string_lossy()))
+        })
+        .collect();
+    let key = |p: &PathBuf| {
+        let s = p
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let digits: String = s.chars().filter(|c| c.is_ascii_digit()).collect();
+        (digits.parse::<u64>().unwrap_or(0), s)
+    };
+    files.sort_by_key(key);
+    Ok(files)
+}
+
+/// Tokens of an example: prefix ++ task ++ plan, and the position of the plan marker.
+pub fn example_tokens(
+    tok: &Tokenizer,
+    d: &PreparedDomain,
+    task_text: &str,
+    plan_text: Option<&str>,
+) -> Result<(Vec<u32>, usize), TrainError> {
+    let enc = |s: &str| tok.encode(s).map_err(|e| TrainError::Data(e.to_string()));
+    let mut tokens = d.prefix_tokens.clone();
+    tokens.extend(enc(task_text)?);
+    let plan_start = tokens.len() - 1;
+    if let Some(p) = plan_text {
+        tokens.extend(enc(p)?);
+    }
+    Ok((tokens, plan_start))
+}
+
+/// The checkpoint: parameters, AdamW moments, book and EMA state, step and generator.
+#[derive(Debug, Serialize, Deserialize)]
+struct CheckpointState {
+    step: usize,
+    rng: u64,
+    ema_counts: Vec<f32>,
+    order: Vec<usize>,
+}
+
+struct AdamW {
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    t: usize,
+}
+
+impl AdamW {
+    fn new(vars: &[(String, Var)]) -> Result<Self, TrainError> {
+        let z = |v: &Var| v.as_tensor().zeros_like();
+        Ok(Self {
+            m: vars.iter().map(|(_, v)| z(v)).collect::<Result<_, _>>()?,
+            v: vars.iter().map(|(_, v)| z(v)).collect::<Result<_, _>>()?,
+            t: 0,
+        })
+    }
+
+    /// One decoupled-weight-decay Adam step (β1 0.9, β2 0.999, ε 1e-8).
+    fn step(
+        &mut self,
+        vars: &[(String, Var)],
+        grads: &candle_core::backprop::GradStore,
+        lr: f64,
+        wd: f64,
+    ) -> Result<(), TrainError> {
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+        self.t += 1;
+        let (c1, c2) = (1.0 - b1.powi(self.t as i32), 1.0 - b2.powi(self.t as i32));
+        for (i, (_, var)) in vars.iter().enumerate() {
+            let Some(g) = grads.get(var) else { continue };
+            self.m[i] = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
+            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let mh = (&self.m[i] / c1)?;
+            let vh = (&self.v[i] / c2)?;
+            let upd = (mh / (vh.sqrt()? + eps)?)?;
+            let w = var.as_tensor();
+            let next = ((w * (1.0 - lr * wd))? - (upd * lr)?)?;
+            var.set(&next)?;
+        }
+        Ok(())
+    }
+}
+
+/// What a training run reports.
+pub struct Report {
+    pub manifest: Manifest,
+    pub out: PathBuf,
+}
+
+/// Builds the training examples of every domain: labelled, viewed, tokenized, and their
+/// base-model features. Returns the features and the data record.
+fn build_data(
+    cfg: &TrainConfig,
+    mem: &MemoryConfig,
+    model: &Model,
+    tok: &Tokenizer,
+    rng: &mut Rng,
+) -> Result<(Vec<Features>, Training), TrainError> {
+    let data = |e: &dyn std::fmt::Display| TrainError::Data(e.to_string());
+    let mut record = Training::default();
+    let (mut examples, mut feats) = (Vec::new(), Vec::new());
+    for dd in &cfg.domains {
+        let pd = prepare_domain(model, tok, &dd.domain)?;
+        let mut used = Vec::new();
+        for file in problem_files(&dd.train, &dd.problems)? {
+            let p = Problem::from_file(&file, &pd.domain).map_err(|e| data(&e))?;
+            let task = GroundTask::new(&pd.domain, &p).map_err(|e| data(&e))?;
+            let name = file
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
+            let Some(plan) = label::shortest_plan(&task, cfg.train.max_states) else {
+                record.unsolved.push(format!("{}/{name}", dd.train));
+                continue;
+            };
+            let mut views = vec![View::default()];
+            views.extend((0..cfg.train.augment).map(|_| prompt::random_view(&pd.domain, &p, rng)));
+            for v in views {
+                let t = prompt::task_part(&pd.domain, &p, &v);
+                let pl = prompt::plan_part(&task, &plan, &v);
+                examples.push(example_tokens(tok, &pd, &t, Some(&pl))?);
+            }
+            used.push(name);
+        }
+        record.problems.insert(dd.domain.clone(), used);
+        let bar = progress(
+            examples.len() as u64,
+            &format!("features {}", pd.domain.name),
+        );
+        let mut scratch = model.scratch(64, 1);
+        for (tokens, plan_start) in examples.drain(..) {
+            record.examples += 1;
+            let f = graph::extract(
+                model,
+                &mut scratch,
+                mem,
+                Some(&pd.prefix),
+                &tokens,
+                plan_start,
+            )?;
+            bar.inc(1);
+            feats.push(f);
+        }
+        bar.finish();
+    }
+    Ok((feats, record))
+}
+
+fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(n);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} {{elapsed}} eta {{eta}} {{msg}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// Trains the bundle of `config_path` into `out` (default `models/NAME/`), resuming from
+/// `out/checkpoint/` when `resume`.
+pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Report, TrainError> {
+    let start = Instant::now();
+    let (cfg, text) = TrainConfig::read(config_path)?;
+    let out = out.map_or_else(|| config_path.with_file_name(&cfg.name), Path::to_path_buf);
+    let gguf_path = bundle::base_path(&cfg.base);
+    let g = GgufFile::open(&gguf_path).map_err(|e| TrainError::Data(e.to_string()))?;
+    let model = Model::load(&g, cfg.train.threads).map_err(|e| TrainError::Data(e.to_string()))?;
+    let tok = Tokenizer::from_gguf(&g).map_err(|e| TrainError::Data(e.to_string()))?;
+    let mc = model.config().clone();
+    let mem = MemoryConfig {
+        layers: cfg.memory.layers.clone(),
+        hidden: mc.hidden,
+        slots: cfg.memory.slots,
+        units: cfg.memory.units,
+        unit_dim: cfg.memory.unit_dim,
+        key_dim: cfg.memory.key_dim,
+    };
+    mem.check(mc.layers)?;
+    let s = &cfg.train;
+    let mut rng = Rng::new(s.seed);
+    let t0 = Instant::now();
+    let (feats, mut record) = build_data(&cfg, &mem, &model, &tok, &mut rng)?;
+    record.features_s = t0.elapsed().as_secs_f64();
+    if feats.is_empty() {
+        return Err(TrainError::Data(
+            "no training example (no train problem solved)".into(),
+        ));
+    }
+    let top = FrozenTop::load(&gguf_path, &mc, mem.layers[0] + 1, DType::F32)?;
+
+    let ckpt = out.join("checkpoint");
+    let mut tr = if resume && ckpt.join("state.toml").exists() {
+        Trainer::load(&ckpt, &mem, s)?
+    } else {
+        Trainer::new(&mem, s)?
+    };
+    let t1 = Instant::now();
+    let bar = progress(s.steps as u64, "train");
+    bar.set_position(tr.step as u64);
+    let (mut run_ce, mut run_vq) = (f64::NAN, f64::NAN);
+    while tr.step < s.steps {
+        let (ce, vq) = tr.step(&top, &feats, s)?;
+        run_ce = if run_ce.is_nan() {
+            ce
+        } else {
+            0.98 * run_ce + 0.02 * ce
+        };
+        run_vq = if run_vq.is_nan() {
+            vq
+        } else {
+            0.98 * run_vq + 0.02 * vq
+        };
+        bar.set_position(tr.step as u64);
+        bar.set_message(format!("ce {run_ce:.4} vq {run_vq:.4}"));
+        if tr.step % s.checkpoint_every.max(1) == 0 || tr.step == s.steps {
+            tr.save(&ckpt)?;
+        }
+    }
+    bar.finish();
+    record.steps_s = t1.elapsed().as_secs_f64();
+    eprintln!(
+        "{} examples' features in {:.0} s; {} steps in {:.0} s",
+        feats.len(),
+        record.features_s,
+        s.steps,
+        record.steps_s
+    );
+    let (ce, vq, usage) = tr.evaluate(&top, &feats, s)?;
+    let total: usize = usage.iter().sum();
+    let entropy: f64 = usage
+        .iter()
+        .filter(|&&c| c > 0)
+        .map(|&c| {
+            let p = c as f64 / total as f64;
+            -p * p.ln()
+        })
+        .sum();
+    let vars = &tr.vars;
+    record.final_ce = ce;
+    record.final_vq = vq;
+    record.units_used = usage.iter().filter(|&&c| c > 0).count();
+    record.unit_perplexity = entropy.exp();
+    record.config = text;
+    record.steps = s.steps;
+    record.seed = s.seed;
+    record.wall_s = start.elapsed().as_secs_f64();
+    record.machine = machine();
+    let weights = MemoryWeights::from_tensors(mem.clone(), &vars.tensors()?)?;
+    let manifest = Manifest {
+        format: bundle::BUNDLE_FORMAT,
+        name: cfg.name.clone(),
+        prompt_format: prompt::FORMAT_VERSION,
+        fingerprint: String::new(),
+        base: Base {
+            file: cfg.base.clone(),
+            sha256: bundle::sha256_file(&gguf_path)?,
+            architecture: mc.arch.clone(),
+            blocks: mc.layers,
+            hidden: mc.hidden,
+        },
+        memory: mem,
+        training: record,
+        metrics: BTreeMap::new(),
+    };
+    let manifest = bundle::save(&out, manifest, &weights)?;
+    Ok(Report { manifest, out })
+}
+
+/// The optimization state: parameters, AdamW moments, the book's EMA, the step, the
+/// generator and the epoch's remaining order.
+pub struct Trainer {
+    pub vars: MemoryVars,
+    ema: Ema,
+    adam: AdamW,
+    pub step: usize,
+    rng: Rng,
+    order: Vec<usize>,
+}
+
+impl Trainer {
+    /// Seeded initial parameters; every unit of the book starts dead, so the first step
+    /// seeds the book from real chunks of M.
+    pub fn new(mem: &MemoryConfig, s: &Settings) -> Result<Self, TrainError> {
+        let vars = MemoryVars::new(mem.clone(), &init(mem, s.seed), DType::F32)?;
+        let mut ema = Ema::new(&vars.book, mem.unit_dim, s.ema_decay, s.dead_below);
+        ema.counts.fill(0.0);
+        let adam = AdamW::new(&vars.vars)?;
+        Ok(Self {
+            vars,
+            ema,
+            adam,
+            step: 0,
+            rng: Rng::new(s.seed ^ 0x5EED),
+            order: Vec::new(),
+        })
+    }
+
+    /// One step on the next example of a shuffled epoch; returns its CE and VQ loss.
+    pub fn step(
+        &mut self,
+        top: &FrozenTop,
+        feats: &[Features],
+        s: &Settings,
+    ) -> Result<(f64, f64), TrainError> {
+        if self.order.is_empty() {
+            self.order = (0..feats.len()).collect();
+            for i in (1..self.order.len()).rev() {
+                self.order.swap(i, self.rng.below(i + 1));
+            }
+        }
+        let Some(i) = self.order.pop() else {
+            return Err(TrainError::Data("no training example".into()));
+        };
+        let (losses, _) = graph::forward(top, &self.vars, &feats[i], Vq::StraightThrough)?;
+        // The codebook term ‖sg(M) − R‖² has no gradient (C follows the EMA).
+        let total = (&losses.ce + (&losses.vq * (s.lambda * s.beta))?)?;
+        let grads = total.backward()?;
+        self.adam
+            .step(&self.vars.vars, &grads, s.lr, s.weight_decay)?;
+        let (mut chunks, mut codes) = (Vec::new(), Vec::new());
+        for w in &losses.written {
+            chunks.extend_from_slice(&w.m);
+            codes.extend_from_slice(&w.codes);
+        }
+        let rng = &mut self.rng;
+        let d = self.vars.cfg.unit_dim;
+        self.ema
+            .update(&mut self.vars.book, d, &chunks, &codes, &mut |_| {
+                rng.below(usize::MAX)
+            });
+        self.step += 1;
+        Ok((
+            losses.ce.to_scalar::<f32>()? as f64,
+            losses.vq.to_scalar::<f32>()? as f64 * (1.0 + s.beta),
+        ))
+    }
+
+    /// Mean CE and VQ loss over `feats`, and how often each unit was chosen.
+    pub fn evaluate(
+        &self,
+        top: &FrozenTop,
+        feats: &[Features],
+        s: &Settings,
+    ) -> Result<(f64, f64, Vec<usize>), TrainError> {
+        let (mut ce, mut vq) = (0.0, 0.0);
+        let mut usage = vec![0usize; self.vars.cfg.units];
+        for f in feats {
+            let (l, _) = graph::forward(top, &self.vars, f, Vq::StraightThrough)?;
+            ce += l.ce.to_scalar::<f32>()? as f64;
+            vq += l.vq.to_scalar::<f32>()? as f64 * (1.0 + s.beta);
+            for w in &l.written {
+                for &c in &w.codes {
+                    usage[c as usize] += 1;
+                }
+            }
+        }
+        let n = feats.len().max(1) as f64;
+        Ok((ce / n, vq / n, usage))
+    }
+
+    /// Writes the checkpoint (tensors first, beside and renamed, then the state).
+    pub fn save(&self, dir: &Path) -> Result<(), TrainError> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| TrainError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let mut t = self.vars.tensors()?;
+        for (i, (name, _)) in self.vars.vars.iter().enumerate() {
+            for (tag, m) in [("adam_m", &self.adam.m[i]), ("adam_v", &self.adam.v[i])] {
+                t.push((
+                    format!("{tag}.{name}"),
+                    m.dims().to_vec(),
+                    m.flatten_all()?.to_vec1()?,
+                ));
+            }
+        }
+        t.push((
+            "ema_sums".into(),
+            vec![self.ema.sums.len()],
+            self.ema.sums.clone(),
+        ));
+        let tmp = dir.join("params.safetensors.tmp");
+        save_tensors(&t, &tmp)?;
+        std::fs::rename(&tmp, dir.join("params.safetensors")).map_err(io(&tmp))?;
+        let state = CheckpointState {
+            step: self.step,
+            rng: self.rng.state(),
+            ema_counts: self.ema.counts.clone(),
+            order: self.order.clone(),
+        };
+        let st = toml::to_string(&state).map_err(|e| TrainError::Data(e.to_string()))?;
+        let stp = dir.join("state.toml");
+        std::fs::write(&stp, st).map_err(io(&stp))
+    }
+
+    /// Reads a checkpoint written by [`Trainer::save`].
+    pub fn load(dir: &Path, mem: &MemoryConfig, s: &Settings) -> Result<Self, TrainError> {
+        let stp = dir.join("state.toml");
+        let text = std::fs::read_to_string(&stp).map_err(|source| TrainError::Io {
+            path: stp.clone(),
+            source,
+        })?;
+        let state: CheckpointState = toml::from_str(&text).map_err(|e| TrainError::Config {
+            path: stp.clone(),
+            msg: e.to_string(),
+        })?;
+        let all = candle_core::safetensors::load(
+            dir.join("params.safetensors"),
+            &candle_core::Device::Cpu,
+        )?;
+        let get = |n: &str| -> Result<Tensor, TrainError> {
+            all.get(n).cloned().ok_or_else(|| {
+                TrainError::Data(format!("checkpoint {}: no tensor {n}", dir.display()))
+            })
+        };
+        let mut tensors = Vec::new();
+        for (name, shape) in mem.tensors() {
+            let t = get(&name)?;
+            tensors.push((name, shape, t.flatten_all()?.to_vec1::<f32>()?));
+        }
+        let vars = MemoryVars::new(mem.clone(), &tensors, DType::F32)?;
+        let mut adam = AdamW::new(&vars.vars)?;
+        for (i, (name, _)) in vars.vars.iter().enumerate() {
+            adam.m[i] = get(&format!("adam_m.{name}"))?;
+            adam.v[i] = get(&format!("adam_v.{name}"))?;
+        }
+        adam.t = state.step;
+        let mut ema = Ema::new(&vars.book, mem.unit_dim, s.ema_decay, s.dead_below);
+        ema.sums = get("ema_sums")?.to_vec1()?;
+        ema.counts = state.ema_counts;
+        Ok(Self {
+            vars,
+            ema,
+            adam,
+            step: state.step,
+            rng: Rng::new(state.rng),
+            order: state.order,
+        })
+    }
+}
+
+/// The machine, for the record: CPU model and core count.
+pub fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cpu}, {cores} cores")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::tests::{VOCAB, tiny_cfg, tiny_gguf};
+
+    fn settings() -> Settings {
+        Settings {
+            seed: 1,
+            steps: 240,
+            lr: 1e-2,
+            weight_decay: 0.0,
+            lambda: 1.0,
+            beta: 0.25,
+            ema_decay: 0.99,
+            dead_below: 0.01,
+            augment: 0,
+            threads: 1,
+            checkpoint_every: 100,
+            max_states: 1000,
+        }
+    }
+
+    #[test]
+    fn tiny_training_lowers_the_loss_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        let t = tiny_gguf(&path, 3);
+        let g = GgufFile::open(&path).unwrap();
+        let model = Model::load(&g, 1).unwrap();
+        let mem = tiny_cfg();
+        let mut rng = Rng::new(7);
+        let mut scratch = model.scratch(16, 1);
+        // Six examples: random prompts, each with its own random 8-token "plan".
+        let feats: Vec<Features> = (0..6)
+            .map(|_| {
+                let tokens: Vec<u32> = (0..24).map(|_| rng.below(VOCAB) as u32).collect();
+                graph::extract(&model, &mut scratch, &mem, None, &tokens, 15).unwrap()
+            })
+            .collect();
+        let top =
+            FrozenTop::from_tensors(model.config(), mem.layers[0] + 1, &t, DType::F32).unwrap();
+        let s = settings();
+        let mut tr = Trainer::new(&mem, &s).unwrap();
+        let (before, ..) = tr.evaluate(&top, &feats, &s).unwrap();
+        while tr.step < s.steps {
+            tr.step(&top, &feats, &s).unwrap();
+        }
+        let (after, vq, usage) = tr.evaluate(&top, &feats, &s).unwrap();
+        assert!(after < before / 5.0, "cross-entropy {before} → {after}");
+        assert!(vq.is_finite());
+        assert!(usage.iter().filter(|&&c| c > 0).count() > 1);
+        // A checkpoint resumes to the same state: the next steps agree exactly.
+        let ck = dir.path().join("ck");
+        tr.save(&ck).unwrap();
+        let mut back = Trainer::load(&ck, &mem, &s).unwrap();
+        let a = tr.step(&top, &feats, &s).unwrap();
+        let b = back.step(&top, &feats, &s).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(tr.vars.book, back.vars.book);
+    }
+}
