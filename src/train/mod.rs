@@ -233,13 +233,15 @@ impl AdamW {
         let (c1, c2) = (1.0 - b1.powi(self.t as i32), 1.0 - b2.powi(self.t as i32));
         for (i, (_, var)) in vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
-            self.m[i] = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
-            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // Detached: the moments must not keep this step's graph alive.
+            let g = g.detach();
+            self.m[i] = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?.detach();
+            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let mh = (&self.m[i] / c1)?;
             let vh = (&self.v[i] / c2)?;
             let upd = (mh / (vh.sqrt()? + eps)?)?;
             let w = var.as_tensor();
-            let next = ((w * (1.0 - lr * wd))? - (upd * lr)?)?;
+            let next = ((w * (1.0 - lr * wd))? - (upd * lr)?)?.detach();
             var.set(&next)?;
         }
         Ok(())
@@ -347,6 +349,11 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
     let t0 = Instant::now();
     let (feats, mut record) = build_data(&cfg, &mem, &model, &tok, &mut rng)?;
     record.features_s = t0.elapsed().as_secs_f64();
+    eprintln!(
+        "{} examples' features in {:.0} s",
+        feats.len(),
+        record.features_s
+    );
     if feats.is_empty() {
         return Err(TrainError::Data(
             "no training example (no train problem solved)".into(),
@@ -380,17 +387,18 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
         bar.set_message(format!("ce {run_ce:.4} vq {run_vq:.4}"));
         if tr.step % s.checkpoint_every.max(1) == 0 || tr.step == s.steps {
             tr.save(&ckpt)?;
+            if bar.is_hidden() {
+                eprintln!(
+                    "step {} of {}: running ce {run_ce:.4}, vq {run_vq:.4} ({:.0} s)",
+                    tr.step,
+                    s.steps,
+                    t1.elapsed().as_secs_f64()
+                );
+            }
         }
     }
     bar.finish();
     record.steps_s = t1.elapsed().as_secs_f64();
-    eprintln!(
-        "{} examples' features in {:.0} s; {} steps in {:.0} s",
-        feats.len(),
-        record.features_s,
-        s.steps,
-        record.steps_s
-    );
     let (ce, vq, usage) = tr.evaluate(&top, &feats, s)?;
     let total: usize = usage.iter().sum();
     let entropy: f64 = usage
