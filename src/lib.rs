@@ -9,5 +9,6 @@ pub mod bundle;
 pub mod memory;
 pub mod model;
 pub mod pddl;
+pub mod planner;
 pub mod prompt;
 pub mod train;

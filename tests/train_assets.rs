@@ -32,7 +32,7 @@ fn minecraft_train_split_is_labelled_and_prompted() {
             let back = prompt::inverse(&view).apply(&text);
             let body = back.trim_end_matches(prompt::END);
             let steps = parse_plan(body, "plan").unwrap();
-            assert!(task.validate(&steps, "plan").unwrap().valid(), "{body}");
+            assert!(task.validate(&steps, "plan").valid(), "{body}");
         }
     }
     assert_eq!(unsolved, ["problem18.pddl"]);

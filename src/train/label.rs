@@ -74,6 +74,6 @@ mod tests {
             &crate::pddl::parse_plan(&names.join("\n"), "plan").unwrap(),
             "plan",
         );
-        assert!(v.unwrap().valid());
+        assert!(v.valid());
     }
 }

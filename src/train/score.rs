@@ -66,19 +66,12 @@ pub fn judge(task: &GroundTask, text: &str) -> (bool, usize, usize, usize) {
     for (i, l) in lines.iter().enumerate() {
         let Some(mut s) = Step::parse(l) else { break };
         s.line = i + 1;
-        if task.resolve(&s, "plan").is_err() {
-            break;
-        }
         steps.push(s);
     }
-    let readable = steps.len();
-    match task.validate(&steps, "plan") {
-        Ok(v) => {
-            let ok = v.valid() && readable == lines.len();
-            (ok, v.goals_met(), v.applied, lines.len())
-        }
-        Err(_) => (false, 0, 0, lines.len()),
-    }
+    // The validator stops at the first unknown, mistyped or inapplicable step.
+    let v = task.validate(&steps, "plan");
+    let ok = v.valid() && steps.len() == lines.len();
+    (ok, v.goals_met(), v.applied, lines.len())
 }
 
 /// Which problems to score and how long a plan may be.
