@@ -6,6 +6,10 @@
 
 pub mod assets;
 pub mod bank;
+pub mod bundle;
+pub mod memory;
 pub mod model;
 pub mod pddl;
 pub mod planner;
+pub mod prompt;
+pub mod train;
