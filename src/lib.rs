@@ -5,6 +5,7 @@
 //! feedback → banks. Each module owns one step; `main.rs` only wires them to the CLI.
 
 pub mod assets;
+pub mod decode;
 pub mod memory;
 pub mod model;
 pub mod pddl;

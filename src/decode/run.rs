@@ -1,0 +1,227 @@
+//! The decoding loop on the backbone: one branch (greedy) or two branches as one batch of
+//! two (contrastive), sharing the prompt's keys and values. Each step masks the branches'
+//! logits with the constraint (if any), chooses a token by the rule, then appends every
+//! token the constraint forces after it without a choice, and feeds the chosen and forced
+//! tokens to every branch in one forward pass (rows of a prefill). The caller owns the
+//! model's [`BlockHook`]: the memory module reads R+ in sequence 0 and R- in sequence 1.
+
+use std::sync::Arc;
+
+use super::DecodeError;
+use super::constraint::{Advance, Constraint};
+use super::contrastive::choose;
+use crate::model::generate::{Stop, StopReason, argmax, prefill};
+use crate::model::kv_cache::KvCache;
+use crate::model::llama::{BlockHook, Model, Row, Scratch};
+
+/// How a token is chosen from the branches' (masked) logits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// argmax of the single branch.
+    Greedy,
+    /// argmax of p_CP (Eq. 13) of branch 0 (p+) against branch 1 (p-).
+    Contrastive { theta: f32 },
+}
+
+impl Rule {
+    pub fn branches(self) -> usize {
+        match self {
+            Rule::Greedy => 1,
+            Rule::Contrastive { .. } => 2,
+        }
+    }
+}
+
+/// A decoded plan and what it cost.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Decoded {
+    /// The plan's tokens; the end token is not among them.
+    pub tokens: Vec<u32>,
+    pub stop: StopReason,
+    /// Tokens chosen by the rule.
+    pub chosen: usize,
+    /// Tokens the constraint forced (appended without a choice).
+    pub forced: usize,
+    /// Forward passes of the batch.
+    pub forwards: usize,
+}
+
+/// The loop's buffers, sized once for a vocabulary and a plan length.
+pub struct Decoder {
+    vocab: usize,
+    plus: Vec<f32>,
+    minus: Vec<f32>,
+    pending: Vec<u32>,
+    rows: Vec<Row>,
+}
+
+impl Decoder {
+    /// Buffers for logits rows of `vocab` and plans of up to `max_tokens` tokens.
+    pub fn new(vocab: usize, max_tokens: usize) -> Self {
+        Self {
+            vocab,
+            plus: vec![0.0; vocab],
+            minus: vec![0.0; vocab],
+            pending: Vec::with_capacity(max_tokens + 1),
+            rows: Vec::with_capacity(2 * (max_tokens + 1)),
+        }
+    }
+
+    /// One choice: masks the branches' rows of `logits` (branch-major, `vocab` each) with
+    /// `constraint`, then applies `rule`. Does not advance the constraint.
+    pub fn choose(
+        &mut self,
+        rule: Rule,
+        logits: &[f32],
+        constraint: Option<&mut Constraint>,
+    ) -> Result<u32, DecodeError> {
+        let n = rule.branches();
+        if logits.len() != n * self.vocab {
+            return Err(DecodeError::Branches {
+                rule,
+                need: n,
+                got: logits.len() / self.vocab.max(1),
+            });
+        }
+        self.plus.copy_from_slice(&logits[..self.vocab]);
+        if n == 2 {
+            self.minus.copy_from_slice(&logits[self.vocab..]);
+        }
+        if let Some(c) = constraint {
+            c.mask(&mut self.plus);
+            if n == 2 {
+                c.mask(&mut self.minus);
+            }
+        }
+        match rule {
+            Rule::Greedy => argmax(&self.plus).ok_or(DecodeError::NaN),
+            Rule::Contrastive { theta } => Ok(choose(&self.plus, &self.minus, theta)?),
+        }
+    }
+
+    /// Decodes a plan. `caches` are the branches (one per `rule.branches()`), each already
+    /// holding the prompt, and `scratch.logits()` holds their next-token logits (see
+    /// [`share_prompt`]). Stops at a token of `stop.tokens`, at the constraint's end token,
+    /// after `stop.max_tokens` tokens, or when a cache is full.
+    pub fn run(
+        &mut self,
+        model: &Model,
+        scratch: &mut Scratch,
+        caches: &mut [&mut KvCache],
+        hook: &mut dyn BlockHook,
+        rule: Rule,
+        mut constraint: Option<&mut Constraint>,
+        stop: &Stop,
+    ) -> Result<Decoded, DecodeError> {
+        let n = rule.branches();
+        if caches.len() != n {
+            return Err(DecodeError::Branches {
+                rule,
+                need: n,
+                got: caches.len(),
+            });
+        }
+        let mut d = Decoded {
+            tokens: Vec::with_capacity(stop.max_tokens),
+            stop: StopReason::MaxTokens,
+            chosen: 0,
+            forced: 0,
+            forwards: 0,
+        };
+        while d.tokens.len() < stop.max_tokens {
+            let logits = &scratch.logits()[..n * self.vocab];
+            let t = self.choose(rule, logits, constraint.as_deref_mut())?;
+            d.chosen += 1;
+            self.pending.clear();
+            let (mut t, mut forced, mut ended) = (t, false, None);
+            loop {
+                if stop.tokens.contains(&t) {
+                    ended = Some(t);
+                    break;
+                }
+                if let Some(c) = constraint.as_deref_mut()
+                    && c.advance(t)? == Advance::End
+                {
+                    ended = Some(t);
+                    break;
+                }
+                self.pending.push(t);
+                d.forced += usize::from(forced);
+                if d.tokens.len() + self.pending.len() == stop.max_tokens {
+                    break;
+                }
+                match constraint.as_deref().and_then(Constraint::forced) {
+                    Some(f) => (t, forced) = (f, true),
+                    None => break,
+                }
+            }
+            d.tokens.extend_from_slice(&self.pending);
+            if let Some(t) = ended {
+                d.stop = StopReason::Token(t);
+                return Ok(d);
+            }
+            if d.tokens.len() == stop.max_tokens {
+                break;
+            }
+            if caches.iter().any(|c| c.remaining() < self.pending.len()) {
+                d.stop = StopReason::CacheFull;
+                return Ok(d);
+            }
+            self.feed(model, scratch, caches, hook)?;
+            d.forwards += 1;
+        }
+        Ok(d)
+    }
+
+    /// Runs the pending tokens through every branch, in chunks of the scratch's rows,
+    /// with logits after the last chunk.
+    fn feed(
+        &mut self,
+        model: &Model,
+        scratch: &mut Scratch,
+        caches: &mut [&mut KvCache],
+        hook: &mut dyn BlockHook,
+    ) -> Result<(), DecodeError> {
+        let n = caches.len();
+        let per = (scratch.max_rows() / n).max(1);
+        let chunks = self.pending.len().div_ceil(per);
+        for (i, part) in self.pending.chunks(per).enumerate() {
+            self.rows.clear();
+            for seq in 0..n {
+                self.rows
+                    .extend(part.iter().map(|&token| Row { seq, token }));
+            }
+            model.forward(scratch, &self.rows, caches, hook, i + 1 == chunks)?;
+        }
+        Ok(())
+    }
+}
+
+/// Prefills `prompt` once and returns `branches` caches (room for `capacity` tokens each
+/// after the prompt) that share its keys and values; `scratch.logits()` then holds each
+/// branch's next-token logits. The prompt's last token runs once per branch, as one batch,
+/// so that a block hook can tell the branches apart from the first logits on.
+pub fn share_prompt(
+    model: &Model,
+    scratch: &mut Scratch,
+    prompt: &[u32],
+    branches: usize,
+    capacity: usize,
+    hook: &mut dyn BlockHook,
+) -> Result<Vec<KvCache>, DecodeError> {
+    let (&last, body) = prompt
+        .split_last()
+        .ok_or_else(|| crate::model::llama::ModelError::Batch("empty prompt".into()))?;
+    let mut first = KvCache::new(model.config(), body.len().max(1));
+    if !body.is_empty() {
+        prefill(model, scratch, &mut first, body, hook)?;
+    }
+    let shared = first.freeze();
+    let mut caches: Vec<KvCache> = (0..branches)
+        .map(|_| KvCache::with_prefix(model.config(), Arc::clone(&shared), capacity + 1))
+        .collect();
+    let rows: Vec<Row> = (0..branches).map(|seq| Row { seq, token: last }).collect();
+    let mut refs: Vec<&mut KvCache> = caches.iter_mut().collect();
+    model.forward(scratch, &rows, &mut refs, hook, true)?;
+    Ok(caches)
+}

@@ -1,0 +1,270 @@
+//! The decoder on the real SmolLM2 tokenizer and model and real PDDL tasks: the plan
+//! syntax tokenizes line by line; grammar-constrained decoding of arbitrary logits always
+//! gives well-formed actions of the task; applicable-constrained decoding always gives an
+//! executable plan; the contrastive two-branch loop runs on the model with forced tokens.
+
+use nesypr::decode::{
+    Advance, Automaton, Constraint, Decoder, Mode, Rule, THETA, run::share_prompt,
+};
+use nesypr::model::generate::{Stop, StopReason};
+use nesypr::model::gguf::GgufFile;
+use nesypr::model::llama::Model;
+use nesypr::model::tokenizer::Tokenizer;
+use nesypr::pddl::{Domain, GroundTask, Problem, parse_plan};
+
+const END: &str = "<|im_end|>";
+
+fn tokenizer() -> (GgufFile, Tokenizer) {
+    let g = GgufFile::open(&nesypr::assets::default_gguf()).expect("default GGUF (tools/setup)");
+    let t = Tokenizer::from_gguf(&g).expect("tokenizer");
+    (g, t)
+}
+
+fn task(domain: &str, problem: &str) -> (Domain, Problem, GroundTask) {
+    let dir = nesypr::assets::dir();
+    let d = Domain::from_file(&dir.join(domain)).expect("domain");
+    let p = Problem::from_file(&dir.join(problem), &d).expect("problem");
+    let t = GroundTask::new(&d, &p).expect("ground");
+    (d, p, t)
+}
+
+fn tasks() -> Vec<(String, GroundTask)> {
+    let mut v = vec![];
+    for (dom, dirs) in [
+        ("pddlgym/minecraft.pddl", "pddlgym/minecraft_test"),
+        ("pddlgym/rearrangement.pddl", "pddlgym/rearrangement_test"),
+    ] {
+        for i in 0..3 {
+            let prob = format!("{dirs}/test_problem{i}.pddl");
+            v.push((prob.clone(), task(dom, &prob).2));
+        }
+    }
+    v
+}
+
+/// xorshift64*: deterministic logits without a dependency.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+    fn logits(&mut self, out: &mut [f32]) {
+        for x in out {
+            *x = (self.next() >> 40) as f32 / (1u64 << 24) as f32 * 20.0 - 10.0;
+        }
+    }
+}
+
+fn line(task: &GroundTask, op: usize) -> String {
+    let o = &task.operators[op];
+    let mut s = task.schemas[o.schema as usize].name.clone();
+    for &a in o.args.iter() {
+        s.push(' ');
+        s.push_str(&task.objects[a as usize]);
+    }
+    s.push('\n');
+    s
+}
+
+#[test]
+fn a_plan_tokenizes_as_its_lines_and_the_end_token() {
+    let (_g, tok) = tokenizer();
+    let end = tok.token_id(END).expect("<|im_end|>");
+    assert_eq!(end, 2);
+    let mut rng = Rng(7);
+    for (name, t) in tasks() {
+        // Random walks through the simulator: real executable plans of the task.
+        for _ in 0..5 {
+            let mut s = t.init.clone();
+            let mut text = String::new();
+            let mut tokens = vec![];
+            for _ in 0..12 {
+                let ops: Vec<usize> = t.applicable(&s).collect();
+                if ops.is_empty() {
+                    break;
+                }
+                let op = ops[(rng.next() % ops.len() as u64) as usize];
+                let l = line(&t, op);
+                tokens.extend(tok.encode(&l).unwrap());
+                text.push_str(&l);
+                s = t.operators[op].apply(&s);
+            }
+            text.push_str(END);
+            tokens.push(end);
+            assert_eq!(tok.encode(&text).unwrap(), tokens, "{name}: {text}");
+        }
+    }
+}
+
+/// Decodes with random logits through `mode`, returning the text and the lines.
+fn random_decode(
+    t: &GroundTask,
+    a: &Automaton,
+    tok: &Tokenizer,
+    mode: Mode,
+    rule: Rule,
+    rng: &mut Rng,
+) -> (String, Vec<u32>) {
+    let vocab = tok.vocab_size();
+    let mut c = Constraint::new(a, t, mode);
+    let mut dec = Decoder::new(vocab, 512);
+    let mut logits = vec![0.0; rule.branches() * vocab];
+    let (mut out, mut lines) = (vec![], vec![]);
+    for _ in 0..400 {
+        rng.logits(&mut logits);
+        let x = dec.choose(rule, &logits, Some(&mut c)).unwrap();
+        match c.advance(x).unwrap() {
+            Advance::End => return (tok.decode(&out).unwrap(), lines),
+            Advance::Line(l) => lines.push(l),
+            Advance::Token => {}
+        }
+        out.push(x);
+        while let Some(f) = c.forced() {
+            match c.advance(f).unwrap() {
+                Advance::End => return (tok.decode(&out).unwrap(), lines),
+                Advance::Line(l) => lines.push(l),
+                Advance::Token => {}
+            }
+            out.push(f);
+        }
+    }
+    // Cut at the last complete line.
+    let text = tok.decode(&out).unwrap();
+    let cut = text.rfind('\n').map_or(0, |i| i + 1);
+    (text[..cut].to_owned(), lines)
+}
+
+#[test]
+fn grammar_constrained_decoding_gives_well_formed_actions() {
+    let (_g, tok) = tokenizer();
+    let end = tok.token_id(END).unwrap();
+    let mut rng = Rng(11);
+    for (name, t) in tasks() {
+        let a = Automaton::new(&t, &tok, end).unwrap();
+        assert!(a.lines() >= t.operators.len(), "{name}");
+        for rule in [Rule::Greedy, Rule::Contrastive { theta: THETA }] {
+            for _ in 0..4 {
+                let (text, lines) = random_decode(&t, &a, &tok, Mode::Grammar, rule, &mut rng);
+                let steps = parse_plan(&text, &name).unwrap();
+                assert_eq!(steps.len(), lines.len(), "{name}: {text}");
+                for s in &steps {
+                    // Every argument is an object of the parameter's type.
+                    let si = t.schema_index(&s.action).expect("known action") as usize;
+                    let params = &t.schemas[si].params;
+                    assert_eq!(params.len(), s.args.len(), "{name}: {text}");
+                    for (p, arg) in params.iter().zip(&s.args) {
+                        let o = t.object_id(arg).expect("known object");
+                        assert!(p.1.contains(&o), "{name}: {arg} is not a {}", p.0);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn applicable_constrained_decoding_gives_executable_plans() {
+    let (_g, tok) = tokenizer();
+    let end = tok.token_id(END).unwrap();
+    let mut rng = Rng(13);
+    for (name, t) in tasks() {
+        let a = Automaton::new(&t, &tok, end).unwrap();
+        for rule in [Rule::Greedy, Rule::Contrastive { theta: THETA }] {
+            for _ in 0..4 {
+                let (text, lines) = random_decode(&t, &a, &tok, Mode::Applicable, rule, &mut rng);
+                let steps = parse_plan(&text, &name).unwrap();
+                assert_eq!(steps.len(), lines.len());
+                let v = t.validate(&steps, &name).unwrap();
+                assert!(v.failure.is_none(), "{name}: {text}\n{:?}", v.failure);
+                assert_eq!(v.applied, steps.len());
+            }
+        }
+    }
+}
+
+#[test]
+fn a_disallowed_token_is_an_error_not_a_panic() {
+    let (_g, tok) = tokenizer();
+    let end = tok.token_id(END).unwrap();
+    let (_d, _p, t) = task(
+        "pddlgym/minecraft.pddl",
+        "pddlgym/minecraft_test/test_problem0.pddl",
+    );
+    let a = Automaton::new(&t, &tok, end).unwrap();
+    let mut c = Constraint::new(&a, &t, Mode::Grammar);
+    let bad = tok.encode(" banana").unwrap()[0];
+    assert!(!c.allowed().contains(&bad));
+    assert!(c.advance(bad).is_err());
+    // The end token is allowed at a line's start only.
+    assert!(c.allowed().contains(&end));
+    let first = c.allowed()[0];
+    c.advance(first).unwrap();
+    assert!(!c.allowed().contains(&end));
+    assert!(c.advance(end).is_err());
+}
+
+#[test]
+fn contrastive_decoding_on_the_model_with_forced_tokens() {
+    let (g, tok) = tokenizer();
+    let m = Model::load(&g, 2).unwrap();
+    let end = tok.token_id(END).unwrap();
+    let dir = nesypr::assets::dir();
+    let (_d, _p, t) = task(
+        "pddlgym/minecraft.pddl",
+        "pddlgym/minecraft_test/test_problem0.pddl",
+    );
+    let problem =
+        std::fs::read_to_string(dir.join("pddlgym/minecraft_test/test_problem0.pddl")).unwrap();
+    let prompt = tok
+        .encode(&format!(
+            "<|im_start|>user\nWrite a plan, one action per line.\n{}<|im_end|>\n<|im_start|>assistant\n",
+            &problem[..problem.len().min(700)]
+        ))
+        .unwrap();
+    let a = Automaton::new(&t, &tok, end).unwrap();
+    let stop = Stop {
+        max_tokens: 40,
+        tokens: tok.control_tokens().to_vec(),
+    };
+    let mut scratch = m.scratch(64, 2);
+    let mut dec = Decoder::new(tok.vocab_size(), stop.max_tokens);
+    for (mode, rule) in [
+        (Mode::Applicable, Rule::Contrastive { theta: THETA }),
+        (Mode::Grammar, Rule::Greedy),
+    ] {
+        let n = rule.branches();
+        let mut caches = share_prompt(&m, &mut scratch, &prompt, n, 64, &mut ()).unwrap();
+        let mut refs: Vec<_> = caches.iter_mut().collect();
+        let mut c = Constraint::new(&a, &t, mode);
+        let d = dec
+            .run(
+                &m,
+                &mut scratch,
+                &mut refs,
+                &mut (),
+                rule,
+                Some(&mut c),
+                &stop,
+            )
+            .unwrap();
+        // The end token, chosen or forced, is not among the tokens.
+        let ended = usize::from(matches!(d.stop, StopReason::Token(_)));
+        assert!(d.tokens.len() + ended >= d.chosen + d.forced, "{d:?}");
+        assert!(d.tokens.len() <= d.chosen + d.forced, "{d:?}");
+        assert!(d.forced > 0, "{mode:?}: no token was forced");
+        assert!(d.forwards < d.tokens.len());
+        let text = tok.decode(&d.tokens).unwrap();
+        let cut = text.rfind('\n').map_or(0, |i| i + 1);
+        let steps = parse_plan(&text[..cut], "model").unwrap();
+        let v = t.validate(&steps, "model").unwrap();
+        if mode == Mode::Applicable {
+            assert!(v.failure.is_none(), "{text}");
+        }
+        for cache in &caches {
+            assert!(cache.len() > prompt.len() && cache.len() <= prompt.len() + d.tokens.len());
+        }
+    }
+}
