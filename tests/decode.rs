@@ -4,13 +4,13 @@
 //! executable plan; the contrastive two-branch loop runs on the model with forced tokens.
 
 use nesypr::decode::{
-    Advance, Automaton, Constraint, Decoder, Mode, Rule, THETA, run::share_prompt,
+    Advance, Automaton, Constraint, Decoded, Decoder, Mode, Rule, THETA, run::share_prompt,
 };
 use nesypr::model::generate::{Stop, StopReason};
 use nesypr::model::gguf::GgufFile;
-use nesypr::model::llama::Model;
+use nesypr::model::llama::{BlockHook, Model, RowInfo};
 use nesypr::model::tokenizer::Tokenizer;
-use nesypr::pddl::{Domain, GroundTask, Problem, parse_plan};
+use nesypr::pddl::{Domain, GroundTask, Problem, Validation, parse_plan};
 
 const END: &str = "<|im_end|>";
 
@@ -110,12 +110,12 @@ fn random_decode(
 ) -> (String, Vec<u32>) {
     let vocab = tok.vocab_size();
     let mut c = Constraint::new(a, t, mode);
-    let mut dec = Decoder::new(vocab, 512);
+    let mut dec = Decoder::new(rule, vocab, 512);
     let mut logits = vec![0.0; rule.branches() * vocab];
     let (mut out, mut lines) = (vec![], vec![]);
     for _ in 0..400 {
         rng.logits(&mut logits);
-        let x = dec.choose(rule, &logits, Some(&mut c)).unwrap();
+        let x = dec.choose(&logits, Some(&mut c)).unwrap();
         match c.advance(x).unwrap() {
             Advance::End => return (tok.decode(&out).unwrap(), lines),
             Advance::Line(l) => lines.push(l),
@@ -206,8 +206,58 @@ fn a_disallowed_token_is_an_error_not_a_panic() {
     assert!(c.advance(end).is_err());
 }
 
+/// Makes the second branch differ from the first (a stand-in for R- until the memory
+/// module reads R per sequence): halves its hidden states after the first block.
+struct Weaken;
+impl BlockHook for Weaken {
+    fn after_block(&mut self, layer: usize, rows: &[RowInfo], hidden: &mut [f32]) {
+        let d = hidden.len() / rows.len().max(1);
+        for (r, h) in rows.iter().zip(hidden.chunks_mut(d)) {
+            if layer == 0 && r.seq == 1 {
+                h.iter_mut().for_each(|x| *x *= 0.5);
+            }
+        }
+    }
+}
+
+fn run(
+    m: &Model,
+    tok: &Tokenizer,
+    prompt: &[u32],
+    rule: Rule,
+    c: Option<&mut Constraint>,
+    hook: &mut dyn BlockHook,
+) -> Decoded {
+    let stop = Stop {
+        max_tokens: 40,
+        tokens: tok.control_tokens().to_vec(),
+    };
+    let mut scratch = m.scratch(64, 2);
+    let mut dec = Decoder::new(rule, tok.vocab_size(), stop.max_tokens);
+    let mut caches = share_prompt(m, &mut scratch, prompt, rule.branches(), 64, hook).unwrap();
+    let mut refs: Vec<_> = caches.iter_mut().collect();
+    let d = dec.run(m, &mut scratch, &mut refs, hook, c, &stop).unwrap();
+    // The end token, chosen or forced, is not among the tokens.
+    let ended = usize::from(matches!(d.stop, StopReason::Token(_)));
+    assert!(d.tokens.len() + ended >= d.chosen + d.forced, "{d:?}");
+    assert!(d.tokens.len() <= d.chosen + d.forced, "{d:?}");
+    for cache in &caches {
+        assert!(cache.len() >= prompt.len() && cache.len() <= prompt.len() + d.tokens.len());
+    }
+    d
+}
+
+/// The plan's complete lines, validated on `t`.
+fn check(t: &GroundTask, tok: &Tokenizer, d: &Decoded) -> (String, Validation) {
+    let text = tok.decode(&d.tokens).unwrap();
+    let cut = text.rfind('\n').map_or(0, |i| i + 1);
+    let steps = parse_plan(&text[..cut], "model").unwrap();
+    let v = t.validate(&steps, "model").unwrap();
+    (text, v)
+}
+
 #[test]
-fn contrastive_decoding_on_the_model_with_forced_tokens() {
+fn the_decoding_loop_on_the_model() {
     let (g, tok) = tokenizer();
     let m = Model::load(&g, 2).unwrap();
     let end = tok.token_id(END).unwrap();
@@ -225,46 +275,47 @@ fn contrastive_decoding_on_the_model_with_forced_tokens() {
         ))
         .unwrap();
     let a = Automaton::new(&t, &tok, end).unwrap();
-    let stop = Stop {
-        max_tokens: 40,
-        tokens: tok.control_tokens().to_vec(),
-    };
-    let mut scratch = m.scratch(64, 2);
-    let mut dec = Decoder::new(tok.vocab_size(), stop.max_tokens);
-    for (mode, rule) in [
-        (Mode::Applicable, Rule::Contrastive { theta: THETA }),
-        (Mode::Grammar, Rule::Greedy),
-    ] {
-        let n = rule.branches();
-        let mut caches = share_prompt(&m, &mut scratch, &prompt, n, 64, &mut ()).unwrap();
-        let mut refs: Vec<_> = caches.iter_mut().collect();
+
+    // Two equal branches in one batch with ϑ = 1 (V_head = {argmax p+}) decode exactly as
+    // greedy on one branch: the shared prompt and the batch of two change nothing.
+    let greedy = run(&m, &tok, &prompt, Rule::Greedy, None, &mut ());
+    let cp = run(
+        &m,
+        &tok,
+        &prompt,
+        Rule::Contrastive { theta: 1.0 },
+        None,
+        &mut (),
+    );
+    assert_eq!(greedy.tokens, cp.tokens);
+    assert!(!greedy.tokens.is_empty());
+
+    // Constrained greedy: forced tokens, fewer forward passes than tokens, and a plan of
+    // well-formed (grammar) or executable (applicable) actions.
+    for mode in [Mode::Grammar, Mode::Applicable] {
         let mut c = Constraint::new(&a, &t, mode);
-        let d = dec
-            .run(
-                &m,
-                &mut scratch,
-                &mut refs,
-                &mut (),
-                rule,
-                Some(&mut c),
-                &stop,
-            )
-            .unwrap();
-        // The end token, chosen or forced, is not among the tokens.
-        let ended = usize::from(matches!(d.stop, StopReason::Token(_)));
-        assert!(d.tokens.len() + ended >= d.chosen + d.forced, "{d:?}");
-        assert!(d.tokens.len() <= d.chosen + d.forced, "{d:?}");
-        assert!(d.forced > 0, "{mode:?}: no token was forced");
-        assert!(d.forwards < d.tokens.len());
-        let text = tok.decode(&d.tokens).unwrap();
-        let cut = text.rfind('\n').map_or(0, |i| i + 1);
-        let steps = parse_plan(&text[..cut], "model").unwrap();
-        let v = t.validate(&steps, "model").unwrap();
+        let d = run(&m, &tok, &prompt, Rule::Greedy, Some(&mut c), &mut ());
+        let (text, v) = check(&t, &tok, &d);
+        assert!(
+            d.forced > 0,
+            "{mode:?}: no token was forced: {d:?} {text:?}"
+        );
+        assert!(d.forwards < d.tokens.len(), "{d:?}");
         if mode == Mode::Applicable {
             assert!(v.failure.is_none(), "{text}");
         }
-        for cache in &caches {
-            assert!(cache.len() > prompt.len() && cache.len() <= prompt.len() + d.tokens.len());
-        }
     }
+
+    // Contrastive with two different branches under the applicable constraint.
+    let mut c = Constraint::new(&a, &t, Mode::Applicable);
+    let d = run(
+        &m,
+        &tok,
+        &prompt,
+        Rule::Contrastive { theta: THETA },
+        Some(&mut c),
+        &mut Weaken,
+    );
+    let (text, v) = check(&t, &tok, &d);
+    assert!(v.failure.is_none(), "{text}");
 }

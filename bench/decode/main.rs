@@ -111,13 +111,10 @@ fn main() -> Result<()> {
         p_cp(plus, minus, THETA, &mut out).ok();
     });
     println!("| full p_CP distribution (`p_cp`, tests only) | {mn:.1} | {md:.1} |");
-    let mut dec = Decoder::new(vocab, tokens);
+    let mut dec = Decoder::new(Rule::Contrastive { theta: THETA }, vocab, tokens);
     let mut c = Constraint::new(&a, &task, Mode::Grammar);
     let (mn, md) = time(n, || {
-        std::hint::black_box(
-            dec.choose(Rule::Contrastive { theta: THETA }, &logits, Some(&mut c))
-                .ok(),
-        );
+        std::hint::black_box(dec.choose(&logits, Some(&mut c)).ok());
     });
     println!(
         "| Decoder::choose, contrastive + grammar (copy, 2 masks, choose) | {mn:.1} | {md:.1} |"
@@ -161,16 +158,9 @@ fn main() -> Result<()> {
             )?;
             let mut refs: Vec<_> = caches.iter_mut().collect();
             let mut c = (mode != Mode::None).then(|| Constraint::new(&a, &task, mode));
+            let mut dec = Decoder::new(rule, vocab, tokens);
             let t = Instant::now();
-            let r = dec.run(
-                &model,
-                &mut scratch,
-                &mut refs,
-                &mut (),
-                rule,
-                c.as_mut(),
-                &stop,
-            )?;
+            let r = dec.run(&model, &mut scratch, &mut refs, &mut (), c.as_mut(), &stop)?;
             times.push(t.elapsed());
             last = Some(r);
         }

@@ -155,7 +155,7 @@ impl Automaton {
                     seq.extend_from_slice(&objects[a as usize]);
                 }
                 seq.extend_from_slice(&newline);
-                if lines.len() % stride == 0 {
+                if lines.len().is_multiple_of(stride) {
                     text.clear();
                     text.push_str(&s.name.to_lowercase());
                     for &a in &args {

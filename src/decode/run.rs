@@ -46,8 +46,9 @@ pub struct Decoded {
     pub forwards: usize,
 }
 
-/// The loop's buffers, sized once for a vocabulary and a plan length.
+/// The loop's rule and buffers, sized once for a vocabulary and a plan length.
 pub struct Decoder {
+    rule: Rule,
     vocab: usize,
     plus: Vec<f32>,
     minus: Vec<f32>,
@@ -56,9 +57,11 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    /// Buffers for logits rows of `vocab` and plans of up to `max_tokens` tokens.
-    pub fn new(vocab: usize, max_tokens: usize) -> Self {
+    /// Decoding by `rule`, with buffers for logits rows of `vocab` and plans of up to
+    /// `max_tokens` tokens.
+    pub fn new(rule: Rule, vocab: usize, max_tokens: usize) -> Self {
         Self {
+            rule,
             vocab,
             plus: vec![0.0; vocab],
             minus: vec![0.0; vocab],
@@ -67,14 +70,18 @@ impl Decoder {
         }
     }
 
+    pub fn rule(&self) -> Rule {
+        self.rule
+    }
+
     /// One choice: masks the branches' rows of `logits` (branch-major, `vocab` each) with
-    /// `constraint`, then applies `rule`. Does not advance the constraint.
+    /// `constraint`, then applies the rule. Does not advance the constraint.
     pub fn choose(
         &mut self,
-        rule: Rule,
         logits: &[f32],
         constraint: Option<&mut Constraint>,
     ) -> Result<u32, DecodeError> {
+        let rule = self.rule;
         let n = rule.branches();
         if logits.len() != n * self.vocab {
             return Err(DecodeError::Branches {
@@ -99,7 +106,7 @@ impl Decoder {
         }
     }
 
-    /// Decodes a plan. `caches` are the branches (one per `rule.branches()`), each already
+    /// Decodes a plan. `caches` are the branches (one per `Rule::branches`), each already
     /// holding the prompt, and `scratch.logits()` holds their next-token logits (see
     /// [`share_prompt`]). Stops at a token of `stop.tokens`, at the constraint's end token,
     /// after `stop.max_tokens` tokens, or when a cache is full.
@@ -109,10 +116,10 @@ impl Decoder {
         scratch: &mut Scratch,
         caches: &mut [&mut KvCache],
         hook: &mut dyn BlockHook,
-        rule: Rule,
         mut constraint: Option<&mut Constraint>,
         stop: &Stop,
     ) -> Result<Decoded, DecodeError> {
+        let rule = self.rule;
         let n = rule.branches();
         if caches.len() != n {
             return Err(DecodeError::Branches {
@@ -130,7 +137,7 @@ impl Decoder {
         };
         while d.tokens.len() < stop.max_tokens {
             let logits = &scratch.logits()[..n * self.vocab];
-            let t = self.choose(rule, logits, constraint.as_deref_mut())?;
+            let t = self.choose(logits, constraint.as_deref_mut())?;
             d.chosen += 1;
             self.pending.clear();
             let (mut t, mut forced, mut ended) = (t, false, None);
