@@ -13,4 +13,5 @@ pub mod model;
 pub mod pddl;
 pub mod planner;
 pub mod prompt;
+pub mod runtime;
 pub mod train;

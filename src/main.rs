@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, pddl, train};
+use nesypr::{bundle, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -80,6 +80,37 @@ enum Command {
         /// Print every generated plan.
         #[arg(long)]
         verbose: bool,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
+    /// A whole plan for a task in one inference, with contrastive planning against the
+    /// procedure banks; prints the plan, its validation and the latency split.
+    Plan {
+        /// The bundle folder (e.g. models/minecraft).
+        #[arg(long)]
+        bundle: PathBuf,
+        domain: PathBuf,
+        problem: PathBuf,
+        /// The bank file (created if missing; tied to the bundle). Default: banks in memory.
+        #[arg(long)]
+        banks: Option<PathBuf>,
+        /// Decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// full, plus-only, minus-only, without-cp, follow-plus or follow-minus.
+        #[arg(long, default_value = "full")]
+        ablation: String,
+        /// "w/o the procedure-book": the plan reads M in place of R (with without-cp).
+        #[arg(long)]
+        without_book: bool,
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        /// Closed loop: stop after this many actions.
+        #[arg(long)]
+        max_actions: Option<usize>,
+        /// Give the banks the validator's verdict as the task's feedback.
+        #[arg(long)]
+        feedback: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
@@ -273,6 +304,50 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 let mut m = b.manifest.clone();
                 m.metrics.extend(metrics);
                 m.write(&dir)?;
+            }
+        }
+        Command::Plan {
+            bundle,
+            domain,
+            problem,
+            banks,
+            constrain,
+            ablation,
+            without_book,
+            max_tokens,
+            max_actions,
+            feedback,
+            threads,
+        } => {
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let opts = runtime::RuntimeOptions {
+                banks,
+                constrain: constrain.parse()?,
+                ablation: ablation.parse()?,
+                without_book,
+                threads,
+                max_plan_tokens: max_tokens,
+                max_actions,
+                ..runtime::RuntimeOptions::default()
+            };
+            let mut rt = runtime::Runtime::open(&bundle, opts)?;
+            let out = rt.plan(0, &d, &p)?;
+            println!("{out}");
+            if feedback {
+                let r = rt.feedback(0, out.success())?;
+                println!(
+                    "feedback {}: {} procedures stored, {} already there, {} evicted (event {})",
+                    if out.success() {
+                        "success → M+"
+                    } else {
+                        "failure → M-"
+                    },
+                    r.stored,
+                    r.duplicates,
+                    r.evicted,
+                    r.seq
+                );
             }
         }
         Command::Validate {

@@ -4,9 +4,9 @@
 //! executable plan; the contrastive two-branch loop runs on the model with forced tokens.
 
 use nesypr::decode::{
-    Advance, Automaton, Constraint, Decoded, Decoder, Mode, Rule, THETA, run::share_prompt,
+    Advance, Automaton, Constraint, Decoded, Decoder, End, Mode, Rule, THETA, run::share_prompt,
 };
-use nesypr::model::generate::{Stop, StopReason};
+use nesypr::model::generate::Stop;
 use nesypr::model::gguf::GgufFile;
 use nesypr::model::llama::{BlockHook, Model, RowInfo};
 use nesypr::model::tokenizer::Tokenizer;
@@ -238,7 +238,7 @@ fn run(
     let mut refs: Vec<_> = caches.iter_mut().collect();
     let d = dec.run(m, &mut scratch, &mut refs, hook, c, &stop).unwrap();
     // The end token, chosen or forced, is not among the tokens.
-    let ended = usize::from(matches!(d.stop, StopReason::Token(_)));
+    let ended = usize::from(matches!(d.stop, End::Token(_)));
     assert!(d.tokens.len() + ended >= d.chosen + d.forced, "{d:?}");
     assert!(d.tokens.len() <= d.chosen + d.forced, "{d:?}");
     for cache in &caches {

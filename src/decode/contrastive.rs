@@ -47,12 +47,17 @@ fn check(plus: &[f32], minus: &[f32], theta: f32) -> Result<f32, ContrastiveErro
 }
 
 /// The greedy token of p_CP for logits `plus` (R+ branch) and `minus` (R- branch) with
-/// threshold `theta`: argmax over V_head of l+ − l-, the first of equals. A head token
-/// whose p- logit is −∞ (p- = 0) scores +∞.
+/// threshold `theta`: argmax over V_head of l+ − l-; among equal scores, the larger p+
+/// (then the first). A head token whose p- logit is −∞ (p- = 0) scores +∞.
+///
+/// The tie rule matters when the branches agree: with equal logits S is 0 on the whole
+/// head, p_CP is uniform there, and the paper leaves the choice open; taking the most
+/// likely token under p+ makes contrastive planning with R+ = R- exactly greedy decoding.
 pub fn choose(plus: &[f32], minus: &[f32], theta: f32) -> Result<u32, ContrastiveError> {
     let top = check(plus, minus, theta)?;
     let cut = top + theta.ln();
-    let mut best = (0u32, f32::NEG_INFINITY, false);
+    // (token, score, its l+, found)
+    let mut best = (0u32, f32::NEG_INFINITY, f32::NEG_INFINITY, false);
     for (i, (&lp, &lm)) in plus.iter().zip(minus).enumerate() {
         // `lp >= cut` is false for NaN, so NaN logits are never in the head.
         if lp >= cut && lp.is_finite() {
@@ -61,8 +66,8 @@ pub fn choose(plus: &[f32], minus: &[f32], theta: f32) -> Result<u32, Contrastiv
             } else {
                 lp - lm
             };
-            if !best.2 || s > best.1 {
-                best = (i as u32, s, true);
+            if !best.3 || s > best.1 || (s == best.1 && lp > best.2) {
+                best = (i as u32, s, lp, true);
             }
         }
     }
@@ -218,14 +223,12 @@ mod tests {
         }
 
         #[test]
-        fn equal_branches_keep_the_choice_in_the_head((mut plus, _m) in rows(), theta in 0.01f32..1.0) {
+        fn equal_branches_choose_the_greedy_token((mut plus, _m) in rows(), theta in 0.01f32..1.0) {
             plus[0] = plus[0].max(-12.0);
-            // S = 0 on the head, so p_CP is uniform there; greedy CP picks the head's
-            // first token, not necessarily argmax p+: the point of V_head is only that
-            // the choice stays plausible.
-            let c = choose(&plus, &plus, theta).unwrap() as usize;
-            let top = max_finite(&plus).unwrap();
-            prop_assert!(plus[c] >= top + theta.ln());
+            // S = 0 on the head, so p_CP is uniform there; the tie goes to the larger
+            // p+, so contrastive planning over equal branches is greedy decoding.
+            let c = choose(&plus, &plus, theta).unwrap();
+            prop_assert_eq!(Some(c), argmax(&plus));
         }
     }
 

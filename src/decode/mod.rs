@@ -16,7 +16,7 @@ pub mod run;
 
 pub use constraint::{Advance, Automaton, Constraint, ConstraintError, Mode};
 pub use contrastive::{ContrastiveError, THETA, choose, p_cp};
-pub use run::{Decoded, Decoder, Rule};
+pub use run::{Decoded, Decoder, End, Rule};
 
 use std::str::FromStr;
 

@@ -4,13 +4,15 @@
 //! token the constraint forces after it without a choice, and feeds the chosen and forced
 //! tokens to every branch in one forward pass (rows of a prefill). The caller owns the
 //! model's [`BlockHook`]: the memory module reads R+ in sequence 0 and R- in sequence 1.
+//! In closed loop, where only the first actions of a plan are executed before the next
+//! observation, the loop can stop after a number of complete action lines.
 
 use std::sync::Arc;
 
 use super::DecodeError;
 use super::constraint::{Advance, Constraint};
 use super::contrastive::choose;
-use crate::model::generate::{Stop, StopReason, argmax, prefill};
+use crate::model::generate::{Stop, argmax, prefill};
 use crate::model::kv_cache::KvCache;
 use crate::model::llama::{BlockHook, Model, Row, Scratch};
 
@@ -32,12 +34,25 @@ impl Rule {
     }
 }
 
+/// Why decoding ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum End {
+    /// At this end token (not part of the plan).
+    Token(u32),
+    /// The token budget was spent.
+    MaxTokens,
+    /// A branch's cache had no room for the next tokens.
+    CacheFull,
+    /// The action budget was reached (see [`Decoder::stop_after_actions`]).
+    Actions,
+}
+
 /// A decoded plan and what it cost.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Decoded {
     /// The plan's tokens; the end token is not among them.
     pub tokens: Vec<u32>,
-    pub stop: StopReason,
+    pub stop: End,
     /// Tokens chosen by the rule.
     pub chosen: usize,
     /// Tokens the constraint forced (appended without a choice).
@@ -54,6 +69,8 @@ pub struct Decoder {
     minus: Vec<f32>,
     pending: Vec<u32>,
     rows: Vec<Row>,
+    /// Per token id: whether it ends an action line; and how many lines end the plan.
+    actions: Option<(Box<[bool]>, usize)>,
 }
 
 impl Decoder {
@@ -67,7 +84,14 @@ impl Decoder {
             minus: vec![0.0; vocab],
             pending: Vec::with_capacity(max_tokens + 1),
             rows: Vec::with_capacity(2 * (max_tokens + 1)),
+            actions: None,
         }
+    }
+
+    /// Ends every plan after `max` complete action lines (closed loop). `ends_line[t]`
+    /// says whether token `t` ends a line (its text holds a newline).
+    pub fn stop_after_actions(&mut self, ends_line: Box<[bool]>, max: usize) {
+        self.actions = Some((ends_line, max));
     }
 
     pub fn rule(&self) -> Rule {
@@ -130,11 +154,12 @@ impl Decoder {
         }
         let mut d = Decoded {
             tokens: Vec::with_capacity(stop.max_tokens),
-            stop: StopReason::MaxTokens,
+            stop: End::MaxTokens,
             chosen: 0,
             forced: 0,
             forwards: 0,
         };
+        let mut lines = 0;
         while d.tokens.len() < stop.max_tokens {
             let logits = &scratch.logits()[..n * self.vocab];
             let t = self.choose(logits, constraint.as_deref_mut())?;
@@ -143,17 +168,26 @@ impl Decoder {
             let (mut t, mut forced, mut ended) = (t, false, None);
             loop {
                 if stop.tokens.contains(&t) {
-                    ended = Some(t);
+                    ended = Some(End::Token(t));
                     break;
                 }
                 if let Some(c) = constraint.as_deref_mut()
                     && c.advance(t)? == Advance::End
                 {
-                    ended = Some(t);
+                    ended = Some(End::Token(t));
                     break;
                 }
                 self.pending.push(t);
                 d.forced += usize::from(forced);
+                if let Some((ends_line, max)) = &self.actions
+                    && ends_line.get(t as usize) == Some(&true)
+                {
+                    lines += 1;
+                    if lines >= *max {
+                        ended = Some(End::Actions);
+                        break;
+                    }
+                }
                 if d.tokens.len() + self.pending.len() == stop.max_tokens {
                     break;
                 }
@@ -163,15 +197,15 @@ impl Decoder {
                 }
             }
             d.tokens.extend_from_slice(&self.pending);
-            if let Some(t) = ended {
-                d.stop = StopReason::Token(t);
+            if let Some(end) = ended {
+                d.stop = end;
                 return Ok(d);
             }
             if d.tokens.len() == stop.max_tokens {
                 break;
             }
             if caches.iter().any(|c| c.remaining() < self.pending.len()) {
-                d.stop = StopReason::CacheFull;
+                d.stop = End::CacheFull;
                 return Ok(d);
             }
             self.feed(model, scratch, caches, hook)?;

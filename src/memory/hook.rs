@@ -1,29 +1,18 @@
 //! The memory module at inference, on the backbone's block hook: prompt rows (positions
-//! before the plan marker) are kept per memory layer; at the first plan row the working
-//! memory M is written from them and quantized into R; every plan row then reads M and R.
+//! before the plan marker) are kept per memory layer; the working memory M is written from
+//! them once (at the first plan row, or earlier by [`MemoryHook::write`]) and quantized into
+//! R; every plan row then reads M and R.
+//!
+//! The prompt, M and its read keys are shared by every sequence of the batch; each sequence
+//! has its own R, so that the contrastive branches read R+ and R- while attending over one
+//! working memory (the caller sets them with [`MemoryHook::set_procedure`] after `write`).
 //! All buffers are sized at construction: no allocation per token.
+
+use std::ops::Deref;
 
 use super::weights::{Layer, MemoryWeights};
 use super::{MemoryError, matmul, norm_rows, sigmoid, softmax, vq};
 use crate::model::llama::{BlockHook, RowInfo};
-
-/// One sequence's memory: its prompt rows and, once written, M, R and the read keys.
-struct Seq {
-    /// Rows at positions `write_from..plan_start` write memory; rows from `plan_start` on
-    /// read it; rows before `write_from` (a shared prefix) do neither.
-    write_from: usize,
-    plan_start: usize,
-    /// Prompt rows seen, per memory layer.
-    seen: Vec<usize>,
-    written: Vec<bool>,
-    /// Per memory layer: prompt hidden states (max_prompt × D).
-    prompt: Vec<Vec<f32>>,
-    /// Per memory layer: M and R (S × D), codes (S × q), read keys n(M)·W_kr (S × a).
-    m: Vec<Vec<f32>>,
-    r: Vec<Vec<f32>>,
-    codes: Vec<Vec<u8>>,
-    keys: Vec<Vec<f32>>,
-}
 
 /// Scratch of the write (sized for the longest prompt) and of the read of one row.
 struct Work {
@@ -41,36 +30,53 @@ struct Work {
     out: Vec<f32>,
 }
 
-/// The memory module as a [`BlockHook`] over up to `max_seqs` sequences.
-pub struct MemoryHook<'w> {
-    w: &'w MemoryWeights,
+/// The memory module as a [`BlockHook`] over up to `max_seqs` sequences that share one
+/// prompt. `W` is how the weights are held: a borrow, or an `Arc` for an owner that keeps
+/// the hook beside them.
+pub struct MemoryHook<W: Deref<Target = MemoryWeights>> {
+    w: W,
     max_prompt: usize,
-    seqs: Vec<Seq>,
+    /// Rows at positions `write_from..plan_start` write memory; rows from `plan_start` on
+    /// read it; rows before `write_from` (a shared prefix) do neither.
+    write_from: usize,
+    plan_start: usize,
+    /// Prompt rows seen, per memory layer.
+    seen: Vec<usize>,
+    written: Vec<bool>,
+    /// Per memory layer: prompt hidden states (max_prompt × D).
+    prompt: Vec<Vec<f32>>,
+    /// Per memory layer: M (S × D) and its read keys n(M)·W_kr (S × a).
+    m: Vec<Vec<f32>>,
+    keys: Vec<Vec<f32>>,
+    /// The codes of R as the memory composed it: L_mem × S × q, layer-major.
+    codes: Vec<u8>,
+    /// Per sequence, per memory layer: the R it reads (S × D).
+    r: Vec<Vec<Vec<f32>>>,
+    /// "w/o the procedure-book": reads use M in place of R.
+    without_book: bool,
     work: Work,
-    /// Set when a plan row arrived before all of its prompt rows were seen.
-    incomplete: Option<usize>,
+    /// Set when a plan row arrived before all of the prompt rows were seen.
+    incomplete: bool,
 }
 
-impl<'w> MemoryHook<'w> {
+impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
     /// A hook for prompts of up to `max_prompt` tokens.
-    pub fn new(w: &'w MemoryWeights, max_seqs: usize, max_prompt: usize) -> Self {
+    pub fn new(w: W, max_seqs: usize, max_prompt: usize) -> Self {
         let c = w.config();
         let (d, s, a, l) = (c.hidden, c.slots, c.key_dim, c.layers.len());
-        let seq = || Seq {
+        let per_layer = |n: usize| vec![vec![0.0; n]; l];
+        Self {
+            max_prompt,
             write_from: 0,
             plan_start: 0,
             seen: vec![0; l],
             written: vec![false; l],
-            prompt: vec![vec![0.0; max_prompt * d]; l],
-            m: vec![vec![0.0; s * d]; l],
-            r: vec![vec![0.0; s * d]; l],
-            codes: vec![vec![0; s * c.chunks()]; l],
-            keys: vec![vec![0.0; s * a]; l],
-        };
-        Self {
-            w,
-            max_prompt,
-            seqs: (0..max_seqs.max(1)).map(|_| seq()).collect(),
+            prompt: per_layer(max_prompt * d),
+            m: per_layer(s * d),
+            keys: per_layer(s * a),
+            codes: vec![0; l * s * c.chunks()],
+            r: (0..max_seqs.max(1)).map(|_| per_layer(s * d)).collect(),
+            without_book: false,
             work: Work {
                 hn: vec![0.0; max_prompt * d],
                 kw: vec![0.0; max_prompt * a],
@@ -85,61 +91,124 @@ impl<'w> MemoryHook<'w> {
                 h: vec![0.0; d],
                 out: vec![0.0; d],
             },
-            incomplete: None,
+            incomplete: false,
+            w,
         }
     }
 
-    /// Starts sequence `seq` over: the prompt tokens at positions `write_from..plan_start`
-    /// write memory (`write_from` is the length of a shared, cached prefix, or 0); the plan
-    /// marker at `plan_start` and every row after it read memory.
-    pub fn begin(
-        &mut self,
-        seq: usize,
-        write_from: usize,
-        plan_start: usize,
-    ) -> Result<(), MemoryError> {
+    /// Starts a new prompt: its tokens at positions `write_from..plan_start` write memory
+    /// (`write_from` is the length of a shared, cached prefix, or 0); the plan marker at
+    /// `plan_start` and every row after it, of any sequence, read memory.
+    pub fn begin(&mut self, write_from: usize, plan_start: usize) -> Result<(), MemoryError> {
         if write_from >= plan_start || plan_start - write_from > self.max_prompt {
             return Err(MemoryError::Hook(format!(
                 "prompt rows {write_from}..{plan_start}; this hook holds 1..={} rows",
                 self.max_prompt
             )));
         }
-        let st = self
-            .seqs
-            .get_mut(seq)
-            .ok_or_else(|| MemoryError::Hook(format!("no sequence {seq}")))?;
-        st.write_from = write_from;
-        st.plan_start = plan_start;
-        st.seen.fill(0);
-        st.written.fill(false);
-        self.incomplete = None;
+        self.write_from = write_from;
+        self.plan_start = plan_start;
+        self.seen.fill(0);
+        self.written.fill(false);
+        self.incomplete = false;
+        Ok(())
+    }
+
+    /// "w/o the procedure-book" (the paper's ablation): plan rows read M in place of R.
+    pub fn without_book(&mut self, on: bool) {
+        self.without_book = on;
+    }
+
+    /// Writes M and R of every memory layer now, from the prompt rows seen, so that the
+    /// caller can reconstruct R before the first plan row. Every prompt row must have
+    /// passed the hook.
+    pub fn write(&mut self) -> Result<(), MemoryError> {
+        let want = self.plan_start - self.write_from;
+        if let Some(i) = self.seen.iter().position(|&n| n != want) {
+            return Err(MemoryError::Hook(format!(
+                "memory layer {i} saw {} of the prompt's {want} rows; prefill the prompt \
+                 (without its last token) before writing memory",
+                self.seen[i]
+            )));
+        }
+        for i in 0..self.written.len() {
+            if !self.written[i] {
+                self.write_layer(i);
+            }
+        }
         Ok(())
     }
 
     /// Whether every plan row so far read a memory written from its whole prompt.
     pub fn check(&self) -> Result<(), MemoryError> {
-        match self.incomplete {
-            Some(seq) => Err(MemoryError::Hook(format!(
-                "sequence {seq} read memory before all its prompt rows passed the hook \
-                 (begin it with write_from = the length of its cached prefix)"
-            ))),
-            None => Ok(()),
+        if self.incomplete {
+            return Err(MemoryError::Hook(
+                "a plan row read memory before all the prompt rows passed the hook \
+                 (begin with write_from = the length of the cached prefix)"
+                    .into(),
+            ));
         }
+        Ok(())
     }
 
-    /// The codes of R of sequence `seq` at memory layer `i` (S × q), once written.
-    pub fn codes(&self, seq: usize, i: usize) -> &[u8] {
-        &self.seqs[seq].codes[i]
+    /// The codes of R as the memory composed it, once written: L_mem × S × q unit
+    /// indices, layer-major, then slot, then chunk (the layout of `bank::Banks`).
+    pub fn codes(&self) -> &[u8] {
+        &self.codes
     }
 
-    fn write(&mut self, seq: usize, i: usize) {
+    /// Sequence `seq` reads the runtime procedure of `codes` (L_mem × S × q unit indices,
+    /// the layout of [`MemoryHook::codes`]) instead of the composed R, from now until the
+    /// next write. Call after [`MemoryHook::write`].
+    pub fn set_procedure(&mut self, seq: usize, codes: &[u8]) -> Result<(), MemoryError> {
         let c = self.w.config();
-        let st = &self.seqs[seq];
-        let (d, s, a, t) = (c.hidden, c.slots, c.key_dim, st.plan_start - st.write_from);
+        let (d, q) = (c.unit_dim, c.chunks());
+        if codes.len() != self.codes.len() {
+            return Err(MemoryError::Hook(format!(
+                "a procedure of {} unit indices, this memory has L_mem × S × q = {}",
+                codes.len(),
+                self.codes.len()
+            )));
+        }
+        if let Some(&k) = codes.iter().find(|&&k| k as usize >= c.units) {
+            return Err(MemoryError::Hook(format!(
+                "unit index {k} is not below K = {}",
+                c.units
+            )));
+        }
+        if !self.written.iter().all(|&w| w) {
+            return Err(MemoryError::Hook(
+                "set_procedure before the memory was written".into(),
+            ));
+        }
+        let r = self
+            .r
+            .get_mut(seq)
+            .ok_or_else(|| MemoryError::Hook(format!("no sequence {seq}")))?;
+        let book = self.w.book();
+        let per_layer = c.slots * q;
+        for (layer, layer_codes) in r.iter_mut().zip(codes.chunks_exact(per_layer)) {
+            for (unit, &k) in layer.chunks_exact_mut(d).zip(layer_codes) {
+                unit.copy_from_slice(&book[k as usize * d..][..d]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes M, R (every sequence's) and the read keys of memory layer `i`.
+    fn write_layer(&mut self, i: usize) {
+        let c = self.w.config();
+        let (d, s, a, t) = (
+            c.hidden,
+            c.slots,
+            c.key_dim,
+            self.plan_start - self.write_from,
+        );
+        let per_layer = s * c.chunks();
         let lw = self.w.layer(i);
-        let (st, wk) = (&mut self.seqs[seq], &mut self.work);
+        let wk = &mut self.work;
         // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw
-        norm_rows(&st.prompt[i][..t * d], d, &mut wk.hn[..t * d]);
+        norm_rows(&self.prompt[i][..t * d], d, &mut wk.hn[..t * d]);
         matmul(&wk.hn[..t * d], lw.w_kw, d, a, &mut wk.kw[..t * a]);
         matmul(&wk.hn[..t * d], lw.w_vw, d, d, &mut wk.vw[..t * d]);
         norm_rows(lw.slots, d, &mut wk.u);
@@ -156,28 +225,40 @@ impl<'w> MemoryHook<'w> {
         matmul(&wk.att[..s * t], &wk.vw[..t * d], t, d, &mut wk.u);
         // g = σ(U W_up + b_up); M = g ⊙ U + (1 − g) ⊙ E
         matmul(&wk.u, lw.w_up, d, d, &mut wk.gate);
-        let m = &mut st.m[i];
+        let m = &mut self.m[i];
         for (j, mj) in m.iter_mut().enumerate() {
             let g = sigmoid(wk.gate[j] + lw.b_up[j % d]);
             *mj = g * wk.u[j] + (1.0 - g) * lw.slots[j];
         }
-        // R = VQ(M); read keys n(M) W_kr.
-        vq::quantize(self.w.book(), c.unit_dim, m, &mut st.codes[i], &mut st.r[i]);
+        // R = VQ(M), read by every sequence until one is given another; keys n(M) W_kr.
+        let (first, rest) = self.r.split_at_mut(1);
+        let r0 = &mut first[0][i];
+        let codes = &mut self.codes[i * per_layer..][..per_layer];
+        vq::quantize(self.w.book(), c.unit_dim, m, codes, r0);
+        for other in rest {
+            other[i].copy_from_slice(r0);
+        }
         norm_rows(m, d, &mut wk.u);
-        matmul(&wk.u, lw.w_kr, d, a, &mut st.keys[i]);
-        st.written[i] = true;
+        matmul(&wk.u, lw.w_kr, d, a, &mut self.keys[i]);
+        self.written[i] = true;
     }
 
     fn read(&mut self, seq: usize, i: usize, x: &mut [f32]) {
         let c = self.w.config();
         let (d, s, a) = (c.hidden, c.slots, c.key_dim);
         let lw: Layer<'_> = self.w.layer(i);
-        let (st, wk) = (&self.seqs[seq], &mut self.work);
+        let wk = &mut self.work;
+        let m = &self.m[i];
+        let r = if self.without_book {
+            m
+        } else {
+            &self.r[seq][i]
+        };
         // p = softmax(n(x)W_qr · keysᵀ / √a); e = pM; r = pR; h = e + σ(g_o ⊙ e + b_o) ⊙ r
         norm_rows(x, d, &mut wk.xn);
         matmul(&wk.xn, lw.w_qr, d, a, &mut wk.q);
         let scale = 1.0 / (a as f32).sqrt();
-        for (p, k) in wk.p.iter_mut().zip(st.keys[i].chunks_exact(a)) {
+        for (p, k) in wk.p.iter_mut().zip(self.keys[i].chunks_exact(a)) {
             *p = wk.q.iter().zip(k).map(|(u, v)| u * v).sum::<f32>() * scale;
         }
         softmax(&mut wk.p);
@@ -185,7 +266,7 @@ impl<'w> MemoryHook<'w> {
         wk.out.fill(0.0);
         for j in 0..s {
             let pj = wk.p[j];
-            let (mj, rj) = (&st.m[i][j * d..(j + 1) * d], &st.r[i][j * d..(j + 1) * d]);
+            let (mj, rj) = (&m[j * d..(j + 1) * d], &r[j * d..(j + 1) * d]);
             for ((e, r), (&mv, &rv)) in
                 wk.h.iter_mut()
                     .zip(wk.out.iter_mut())
@@ -207,30 +288,27 @@ impl<'w> MemoryHook<'w> {
     }
 }
 
-impl BlockHook for MemoryHook<'_> {
+impl<W: Deref<Target = MemoryWeights> + Send> BlockHook for MemoryHook<W> {
     fn after_block(&mut self, layer: usize, rows: &[RowInfo], hidden: &mut [f32]) {
         let Some(i) = self.w.config().slot_of(layer) else {
             return;
         };
         let d = self.w.config().hidden;
         for (info, x) in rows.iter().zip(hidden.chunks_exact_mut(d)) {
-            let Some(st) = self.seqs.get_mut(info.seq) else {
-                continue;
-            };
-            if info.pos < st.write_from {
+            if info.pos < self.write_from || info.seq >= self.r.len() {
                 continue;
             }
-            if info.pos < st.plan_start {
-                let at = info.pos - st.write_from;
-                st.prompt[i][at * d..(at + 1) * d].copy_from_slice(x);
-                st.seen[i] += 1;
+            if info.pos < self.plan_start {
+                let at = info.pos - self.write_from;
+                self.prompt[i][at * d..(at + 1) * d].copy_from_slice(x);
+                self.seen[i] += 1;
                 continue;
             }
-            if !st.written[i] {
-                if st.seen[i] != st.plan_start - st.write_from {
-                    self.incomplete = Some(info.seq);
+            if !self.written[i] {
+                if self.seen[i] != self.plan_start - self.write_from {
+                    self.incomplete = true;
                 }
-                self.write(info.seq, i);
+                self.write_layer(i);
             }
             self.read(info.seq, i, x);
         }

@@ -152,14 +152,14 @@ fn identity_at_initialization() {
     let (tokens, w_len) = example();
     let base = plan_logits(&model, &tokens, 0, w_len, &mut ());
     let mut hook = MemoryHook::new(&w, 1, 32);
-    hook.begin(0, 0, w_len).unwrap();
+    hook.begin(0, w_len).unwrap();
     let with = plan_logits(&model, &tokens, 0, w_len, &mut hook);
     hook.check().unwrap();
     assert_eq!(base, with);
     // And live weights do change them.
     let live = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 11)).unwrap();
     let mut hook = MemoryHook::new(&live, 1, 32);
-    hook.begin(0, 0, w_len).unwrap();
+    hook.begin(0, w_len).unwrap();
     assert_ne!(base, plan_logits(&model, &tokens, 0, w_len, &mut hook));
 }
 
@@ -175,7 +175,7 @@ fn hook_matches_the_training_graph() {
     let w = MemoryWeights::from_tensors(cfg.clone(), &tensors).unwrap();
     let (tokens, w_len) = example();
     let mut hook = MemoryHook::new(&w, 1, 32);
-    hook.begin(0, 0, w_len).unwrap();
+    hook.begin(0, w_len).unwrap();
     let got = plan_logits(&model, &tokens, 0, w_len, &mut hook);
     let base = plan_logits(&model, &tokens, 0, w_len, &mut ());
 
@@ -186,7 +186,11 @@ fn hook_matches_the_training_graph() {
     let (losses, logits) = graph::forward(&top, &vars, &f, Vq::StraightThrough).unwrap();
     let want: Vec<Vec<f32>> = logits.to_vec2().unwrap();
     // Same codes in both paths.
-    assert_eq!(losses.written[1].codes, hook.codes(0, 1));
+    let per_layer = cfg.slots * cfg.chunks();
+    assert_eq!(
+        losses.written[1].codes,
+        &hook.codes()[per_layer..2 * per_layer]
+    );
     // The backbone quantizes activations to 8 bits; the graph runs in f32. The memory's
     // effect (with − base) must agree far beyond that noise.
     let (mut err, mut effect) = (0f32, 0f32);
@@ -201,6 +205,99 @@ fn hook_matches_the_training_graph() {
         err < 0.05 * effect,
         "graph vs hook: {err} (effect {effect})"
     );
+}
+
+/// The first plan logits of two sequences over one prompt, as one batch, after the hook
+/// wrote memory from the prompt and `set` gave the sequences their procedures.
+fn two_branch_logits(
+    model: &Model,
+    hook: &mut MemoryHook<&MemoryWeights>,
+    tokens: &[u32],
+    w_len: usize,
+    set: &mut dyn FnMut(&mut MemoryHook<&MemoryWeights>),
+) -> (Vec<f32>, Vec<f32>) {
+    let mut scratch = model.scratch(16, 2);
+    let mut cache = KvCache::new(model.config(), w_len);
+    hook.begin(0, w_len).unwrap();
+    prefill(model, &mut scratch, &mut cache, &tokens[..w_len], hook).unwrap();
+    hook.write().unwrap();
+    set(hook);
+    let shared = cache.freeze();
+    let mut a = KvCache::with_prefix(model.config(), shared.clone(), 1);
+    let mut b = KvCache::with_prefix(model.config(), shared, 1);
+    let marker = tokens[w_len];
+    let rows = [
+        Row {
+            seq: 0,
+            token: marker,
+        },
+        Row {
+            seq: 1,
+            token: marker,
+        },
+    ];
+    model
+        .forward(&mut scratch, &rows, &mut [&mut a, &mut b], hook, true)
+        .unwrap();
+    hook.check().unwrap();
+    let (p, m) = scratch.logits().split_at(VOCAB);
+    (p.to_vec(), m.to_vec())
+}
+
+#[test]
+fn each_sequence_reads_its_own_procedure_over_one_working_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    tiny_gguf(&path, 6);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 31)).unwrap();
+    let (tokens, w_len) = example();
+    // One sequence, memory written lazily at the marker: the reference.
+    let mut hook = MemoryHook::new(&w, 1, 32);
+    hook.begin(0, w_len).unwrap();
+    let alone = plan_logits(&model, &tokens, 0, w_len, &mut hook);
+    let composed = hook.codes().to_vec();
+    let other: Vec<u8> = composed
+        .iter()
+        .map(|&k| ((k as usize + 1) % cfg.units) as u8)
+        .collect();
+    let mut hook = MemoryHook::new(&w, 2, 32);
+    // Both read the composed R: both equal the single sequence.
+    let (p, m) = two_branch_logits(&model, &mut hook, &tokens, w_len, &mut |_| {});
+    assert_eq!(hook.codes(), composed.as_slice());
+    assert_eq!(p, m);
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+    assert!(close(&p, &alone[0]));
+    // Sequence 1 reads another R: its logits move, sequence 0's do not.
+    let (p2, m2) = two_branch_logits(&model, &mut hook, &tokens, w_len, &mut |h| {
+        h.set_procedure(1, &other).unwrap()
+    });
+    assert_eq!(p2, p);
+    assert!(!close(&m2, &p), "sequence 1 ignored its procedure");
+    // The same other R in both: equal again.
+    let (p3, m3) = two_branch_logits(&model, &mut hook, &tokens, w_len, &mut |h| {
+        h.set_procedure(0, &other).unwrap();
+        h.set_procedure(1, &other).unwrap();
+    });
+    assert_eq!(p3, m3);
+    assert_eq!(m3, m2);
+    // Without the procedure-book both read M, whatever R they were given.
+    hook.without_book(true);
+    let (p4, m4) = two_branch_logits(&model, &mut hook, &tokens, w_len, &mut |h| {
+        h.set_procedure(1, &other).unwrap()
+    });
+    assert_eq!(p4, m4);
+    assert!(!close(&p4, &p));
+    // Bad procedures are errors.
+    assert!(hook.set_procedure(0, &other[1..]).is_err());
+    let mut big = other.clone();
+    big[0] = cfg.units as u8;
+    assert!(hook.set_procedure(0, &big).is_err());
+    assert!(hook.set_procedure(2, &other).is_err());
+    hook.begin(0, w_len).unwrap();
+    assert!(hook.write().is_err(), "no prompt rows seen yet");
 }
 
 #[test]

@@ -136,7 +136,7 @@ pub fn score_split(
         );
         let out_gen = match hook.as_mut() {
             Some(h) => {
-                h.begin(0, from, plan_start)?;
+                h.begin(from, plan_start)?;
                 let g = generate(
                     model,
                     &mut scratch,

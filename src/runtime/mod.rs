@@ -1,0 +1,622 @@
+//! The planning runtime (phase ii, the paper's Algorithm 2): one bundle opened once — the
+//! mapped GGUF, the memory weights, the tokenizer, the procedure banks M+ and M-, and each
+//! trained domain's knowledge prefix prefilled once — and two operations on it:
+//!
+//! - [`Runtime::plan`] grounds a task, prompts the model with it, writes the working memory
+//!   M from the prompt once, reconstructs R+ and R- from the banks, and decodes the plan
+//!   (contrastive over the two branches as one batch, or greedy for the ablations that run
+//!   one branch), then keeps the plan's procedures for the task id until its feedback;
+//! - [`Runtime::feedback`] adds the task's R+ to M+ on success or its R- to M- on failure
+//!   (persisted when the banks have a file).
+//!
+//! Every buffer that decoding uses is sized in [`Runtime::open`]; a plan allocates only
+//! per request (grounding, the constraint automaton, the prompt), never per token.
+//! docs/runtime.md has the flow and the measured latency.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::bank::{
+    BankError, Banks, FeedbackReport, Fingerprint, Gram, Outcome, Pending, Polarity,
+    Reconstruction, Shape, TaskId,
+};
+use crate::bundle::{Bundle, BundleError};
+use crate::decode::{
+    Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, End, Mode, Procedure,
+    Rule,
+};
+use crate::memory::{MemoryError, MemoryHook, MemoryWeights};
+use crate::model::generate::{Stop, prefill};
+use crate::model::gguf::{GgufError, GgufFile};
+use crate::model::kv_cache::{KvCache, Prefix};
+use crate::model::llama::{BlockHook, Model, ModelError, Row, Scratch};
+use crate::model::tokenizer::{Tokenizer, TokenizerError};
+use crate::pddl::{Domain, GroundError, GroundTask, Problem, Step, Validation};
+use crate::prompt::{self, View};
+use crate::train::{self, TrainConfig, TrainError};
+
+/// Entries per memory layer in each of M+ and M- unless the options say otherwise.
+pub const DEFAULT_BANK_CAPACITY: usize = 4096;
+
+/// Everything that can stop the runtime; each message says what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    #[error(transparent)]
+    Bundle(#[from] BundleError),
+    #[error(transparent)]
+    Gguf(#[from] GgufError),
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Tokenizer(#[from] TokenizerError),
+    #[error(transparent)]
+    Memory(#[from] MemoryError),
+    #[error(transparent)]
+    Bank(#[from] BankError),
+    #[error(transparent)]
+    Decode(#[from] DecodeError),
+    #[error(transparent)]
+    Constraint(#[from] ConstraintError),
+    #[error(transparent)]
+    Ground(#[from] GroundError),
+    #[error("{bundle}: {source}")]
+    Domains {
+        bundle: PathBuf,
+        #[source]
+        source: TrainError,
+    },
+    #[error("{bundle}: the manifest's fingerprint '{fingerprint}' is not 64 hex digits")]
+    Fingerprint {
+        bundle: PathBuf,
+        fingerprint: String,
+    },
+    #[error(
+        "domain '{name}' is not one this bundle was trained on ({known}); plan with a bundle \
+         trained on it (nesypr train)"
+    )]
+    UnknownDomain { name: String, known: String },
+    #[error(
+        "no plan is waiting for feedback on task {task}: feedback applies once, to one of the \
+         last {capacity} plans (plan the task first)"
+    )]
+    UnknownTask { task: TaskId, capacity: usize },
+    #[error(
+        "task {problem}: its prompt has {tokens} tokens, this runtime holds {max} \
+         (RuntimeOptions::max_task_tokens, or a smaller problem)"
+    )]
+    TaskTooLong {
+        problem: String,
+        tokens: usize,
+        max: usize,
+    },
+    #[error("runtime options: {0}")]
+    Options(String),
+}
+
+/// How the runtime plans. `Default` is the paper's NeSyPr: contrastive planning with both
+/// banks, no decoding constraint, banks in memory only.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeOptions {
+    /// The bank file (created if missing); `None` keeps the banks in memory only.
+    pub banks: Option<PathBuf>,
+    /// Decoding constraint (DESIGN.md D5).
+    pub constrain: Mode,
+    /// Which procedures the branches read and how tokens are chosen.
+    pub ablation: Ablation,
+    /// "w/o the procedure-book": the plan reads M in place of R (one branch only).
+    pub without_book: bool,
+    /// The base model alone, without the bundle's memory (a baseline).
+    pub without_memory: bool,
+    pub threads: usize,
+    /// Tokens a plan may have (its end token excluded).
+    pub max_plan_tokens: usize,
+    /// Closed loop: stop after this many actions.
+    pub max_actions: Option<usize>,
+    /// Tokens a task's part of the prompt (objects, observation, goal) may have.
+    pub max_task_tokens: usize,
+    /// Entries per memory layer in each of M+ and M- (a bank file records its own: a file
+    /// made with another capacity is refused).
+    pub bank_capacity: usize,
+    /// Plans kept waiting for their feedback (the oldest is forgotten first).
+    pub pending: usize,
+}
+
+impl Default for RuntimeOptions {
+    fn default() -> Self {
+        Self {
+            banks: None,
+            constrain: Mode::None,
+            ablation: Ablation::Full,
+            without_book: false,
+            without_memory: false,
+            threads: 2,
+            max_plan_tokens: 128,
+            max_actions: None,
+            max_task_tokens: 1024,
+            bank_capacity: DEFAULT_BANK_CAPACITY,
+            pending: 64,
+        }
+    }
+}
+
+/// Where a plan's time went.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Latency {
+    /// Grounding, the constraint automaton, the prompt's text and tokens.
+    pub ground: Duration,
+    /// The task's prompt rows through the model, the working memory's write, and the
+    /// plan marker's row of each branch.
+    pub prefill: Duration,
+    /// R+ and R- from the banks (Eq. 10), handed to the branches.
+    pub reconstruct: Duration,
+    /// The plan's tokens.
+    pub decode: Duration,
+}
+
+impl Latency {
+    pub fn total(&self) -> Duration {
+        self.ground + self.prefill + self.reconstruct + self.decode
+    }
+}
+
+/// A plan and what it took.
+#[derive(Debug, Clone)]
+pub struct PlanOutcome {
+    /// The plan's non-empty lines, as generated.
+    pub actions: Vec<String>,
+    /// The generated text (the end token excluded).
+    pub text: String,
+    /// The plan run on the task from its initial state, up to its first unreadable line.
+    pub validation: Validation,
+    pub latency: Latency,
+    /// Prompt tokens (the cached domain prefix included) and plan tokens.
+    pub tokens_in: usize,
+    pub tokens_out: usize,
+    /// Of `tokens_out`, the tokens the constraint forced (no choice made).
+    pub forced: usize,
+    /// Composite procedures of R replaced by an entry of M+, and of M-.
+    pub matched: (usize, usize),
+    /// Branches decoded: 2 for contrastive planning, 1 for the one-branch ablations and
+    /// whenever the branches' procedures were equal (then CP is greedy decoding).
+    pub branches: usize,
+    pub end: End,
+}
+
+impl PlanOutcome {
+    /// The paper's success: every line is an action that executes and the goal holds.
+    pub fn success(&self) -> bool {
+        self.validation.valid() && self.validation.steps == self.actions.len()
+    }
+}
+
+impl std::fmt::Display for PlanOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for a in &self.actions {
+            writeln!(f, "{a}")?;
+        }
+        writeln!(f, "; {}", self.validation.to_string().replace('\n', "\n; "))?;
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let l = &self.latency;
+        writeln!(
+            f,
+            "; tokens: {} in, {} out ({} forced); ended: {:?}; procedures matched: {} in M+, \
+             {} in M-; branches decoded: {}",
+            self.tokens_in,
+            self.tokens_out,
+            self.forced,
+            self.end,
+            self.matched.0,
+            self.matched.1,
+            self.branches
+        )?;
+        write!(
+            f,
+            "; latency: ground {:.1} ms, prefill {:.1} ms, bank reconstruction {:.3} ms, \
+             decode {:.1} ms, total {:.1} ms",
+            ms(l.ground),
+            ms(l.prefill),
+            ms(l.reconstruct),
+            ms(l.decode),
+            ms(l.total())
+        )
+    }
+}
+
+/// A trained domain, ready to prompt: its knowledge text and prefilled prefix.
+struct KnownDomain {
+    name: String,
+    knowledge: String,
+    prefix: Arc<Prefix>,
+}
+
+/// One bundle, loaded and warmed up, that plans and learns from feedback.
+pub struct Runtime {
+    opts: RuntimeOptions,
+    tok: Tokenizer,
+    model: Model,
+    hook: Option<MemoryHook<Arc<MemoryWeights>>>,
+    domains: Vec<KnownDomain>,
+    banks: Banks,
+    pending: Pending,
+    rec: Reconstruction,
+    scratch: Scratch,
+    /// Branch caches; cache 0 also takes the task's prompt rows.
+    caches: Vec<KvCache>,
+    /// One-branch decoding, and two-branch decoding by the ablation's rule.
+    greedy: Decoder,
+    contrastive: Decoder,
+    stop: Stop,
+    end: u32,
+}
+
+/// The bundle's fingerprint as bytes (bank files are tied to it).
+fn fingerprint(bundle: &Bundle) -> Result<Fingerprint, RuntimeError> {
+    let hex = &bundle.manifest.fingerprint;
+    let bad = || RuntimeError::Fingerprint {
+        bundle: bundle.dir.clone(),
+        fingerprint: hex.clone(),
+    };
+    if hex.len() != 64 || !hex.is_ascii() {
+        return Err(bad());
+    }
+    let mut out = [0u8; 32];
+    for (o, pair) in out.iter_mut().zip(hex.as_bytes().chunks_exact(2)) {
+        let s = std::str::from_utf8(pair).map_err(|_| bad())?;
+        *o = u8::from_str_radix(s, 16).map_err(|_| bad())?;
+    }
+    Ok(out)
+}
+
+/// Runs `text` (one action per line) on `task`: the non-empty lines, and the validation of
+/// the lines up to the first one that is not an action.
+pub fn check_plan(task: &GroundTask, text: &str) -> (Vec<String>, Validation) {
+    let actions: Vec<String> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .map(str::to_owned)
+        .collect();
+    let mut steps = Vec::with_capacity(actions.len());
+    for (i, l) in actions.iter().enumerate() {
+        let Some(mut s) = Step::parse(l) else { break };
+        s.line = i + 1;
+        steps.push(s);
+    }
+    let v = task.validate(&steps, "plan");
+    (actions, v)
+}
+
+impl Runtime {
+    /// Opens the bundle in `bundle_dir` (checking its base GGUF and fingerprint), loads the
+    /// model, prefills the knowledge prefix of every domain the bundle was trained on, and
+    /// opens the banks (the bank file of `opts.banks`, made for this bundle, or empty ones).
+    pub fn open(bundle_dir: &Path, opts: RuntimeOptions) -> Result<Self, RuntimeError> {
+        let branches = opts.ablation.branches().len();
+        if opts.without_book && branches != 1 {
+            return Err(RuntimeError::Options(
+                "without the procedure-book both branches read the same M; use it with a \
+                 one-branch ablation (without-cp)"
+                    .into(),
+            ));
+        }
+        if opts.without_memory && branches != 1 {
+            return Err(RuntimeError::Options(
+                "without memory both branches are the base model; use it with without-cp".into(),
+            ));
+        }
+        if opts.max_plan_tokens == 0 || opts.max_task_tokens < 2 {
+            return Err(RuntimeError::Options(
+                "max_plan_tokens must be at least 1 and max_task_tokens at least 2".into(),
+            ));
+        }
+        if opts.max_actions == Some(0) {
+            return Err(RuntimeError::Options(
+                "max_actions must be at least 1".into(),
+            ));
+        }
+        let (bundle, gguf_path) = Bundle::open(bundle_dir, None)?;
+        let gguf = GgufFile::open(&gguf_path)?;
+        let tok = Tokenizer::from_gguf(&gguf)?;
+        let model = Model::load(&gguf, opts.threads)?;
+        let end = tok.token_id(prompt::END).ok_or_else(|| {
+            RuntimeError::Options(format!("the tokenizer has no {}", prompt::END))
+        })?;
+        let cfg: TrainConfig = toml::from_str(&bundle.manifest.training.config).map_err(|e| {
+            RuntimeError::Domains {
+                bundle: bundle.dir.clone(),
+                source: TrainError::Data(format!("the manifest's training config: {e}")),
+            }
+        })?;
+        // The banks first: a bank file of another bundle is refused before the warm-up.
+        let mc = bundle.manifest.memory.clone();
+        let shape = Shape {
+            units: mc.units,
+            unit_dim: mc.unit_dim,
+            chunks: mc.chunks(),
+            slots: mc.slots,
+            layers: mc.layers.len(),
+            capacity_plus: opts.bank_capacity,
+            capacity_minus: opts.bank_capacity,
+        };
+        let gram = Gram::from_book(bundle.weights.book(), mc.units, mc.unit_dim)?;
+        let threshold = crate::bank::DEFAULT_THRESHOLD;
+        let banks = match &opts.banks {
+            Some(path) => Banks::open(path, &fingerprint(&bundle)?, shape, gram, threshold)?,
+            None => Banks::in_memory(shape, gram, threshold)?,
+        };
+        let mut domains = Vec::with_capacity(cfg.domains.len());
+        for d in &cfg.domains {
+            let pd = train::prepare_domain(&model, &tok, &d.domain).map_err(|source| {
+                RuntimeError::Domains {
+                    bundle: bundle.dir.clone(),
+                    source,
+                }
+            })?;
+            domains.push(KnownDomain {
+                name: pd.domain.name.clone(),
+                knowledge: prompt::domain_part(&pd.domain),
+                prefix: pd.prefix,
+            });
+        }
+        let longest = domains.iter().map(|d| d.prefix.len()).max().unwrap_or(0);
+        let context = longest + opts.max_task_tokens + opts.max_plan_tokens + 1;
+        if context > model.config().context_length {
+            return Err(RuntimeError::Options(format!(
+                "a prompt of {longest} + {} tokens and a plan of {} exceed the model's \
+                 context of {}",
+                opts.max_task_tokens,
+                opts.max_plan_tokens,
+                model.config().context_length
+            )));
+        }
+        let weights = Arc::new(bundle.weights);
+        let hook = (!opts.without_memory).then(|| {
+            let mut h = MemoryHook::new(weights, branches, opts.max_task_tokens);
+            h.without_book(opts.without_book);
+            h
+        });
+        let mut greedy = Decoder::new(Rule::Greedy, tok.vocab_size(), opts.max_plan_tokens);
+        let mut contrastive =
+            Decoder::new(opts.ablation.rule(), tok.vocab_size(), opts.max_plan_tokens);
+        if let Some(n) = opts.max_actions {
+            let ends_line = (0..tok.vocab_size() as u32)
+                .map(|t| tok.decode(&[t]).map(|s| s.contains('\n')))
+                .collect::<Result<Box<[bool]>, _>>()?;
+            greedy.stop_after_actions(ends_line.clone(), n);
+            contrastive.stop_after_actions(ends_line, n);
+        }
+        // Cache 0 holds the task's rows and then its branch's plan; in two-branch modes the
+        // prompt is frozen into a shared prefix and each cache holds only its plan.
+        let own = opts.max_task_tokens + opts.max_plan_tokens + 1;
+        let caches = (0..branches)
+            .map(|b| {
+                KvCache::new(
+                    model.config(),
+                    if b == 0 {
+                        own
+                    } else {
+                        opts.max_plan_tokens + 1
+                    },
+                )
+            })
+            .collect();
+        let stop = Stop {
+            max_tokens: opts.max_plan_tokens,
+            tokens: tok.control_tokens().to_vec(),
+        };
+        Ok(Self {
+            scratch: model.scratch(64, branches),
+            pending: Pending::new(&shape, opts.pending),
+            rec: Reconstruction::new(&shape),
+            tok,
+            model,
+            hook,
+            domains,
+            banks,
+            caches,
+            greedy,
+            contrastive,
+            stop,
+            end,
+            opts,
+        })
+    }
+
+    /// The options the runtime was opened with.
+    pub fn options(&self) -> &RuntimeOptions {
+        &self.opts
+    }
+
+    /// The banks (to inspect their entries).
+    pub fn banks(&self) -> &Banks {
+        &self.banks
+    }
+
+    /// The tokenizer of the bundle's base model.
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tok
+    }
+
+    /// A plan for `problem` of `domain` (one the bundle was trained on), in one inference;
+    /// its procedures wait under `task_id` for [`Runtime::feedback`].
+    pub fn plan(
+        &mut self,
+        task_id: TaskId,
+        domain: &Domain,
+        problem: &Problem,
+    ) -> Result<PlanOutcome, RuntimeError> {
+        let t0 = Instant::now();
+        let knowledge = prompt::domain_part(domain);
+        let known = self
+            .domains
+            .iter()
+            .find(|d| d.knowledge == knowledge)
+            .ok_or_else(|| RuntimeError::UnknownDomain {
+                name: domain.name.clone(),
+                known: self
+                    .domains
+                    .iter()
+                    .map(|d| d.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+            })?;
+        let task = GroundTask::new(domain, problem)?;
+        let mode = self.opts.constrain;
+        let automaton = match mode {
+            Mode::None => None,
+            _ => Some(Automaton::new(&task, &self.tok, self.end)?),
+        };
+        let mut constraint = automaton.as_ref().map(|a| Constraint::new(a, &task, mode));
+        let tokens = self
+            .tok
+            .encode(&prompt::task_part(domain, problem, &View::default()))?;
+        if tokens.len() > self.opts.max_task_tokens || tokens.len() < 2 {
+            return Err(RuntimeError::TaskTooLong {
+                problem: problem.name.clone(),
+                tokens: tokens.len(),
+                max: self.opts.max_task_tokens,
+            });
+        }
+        let t1 = Instant::now();
+
+        // The task's rows once, as sequence 0, after the domain's cached prefix; they write M.
+        let (body, marker) = tokens.split_at(tokens.len() - 1);
+        let w0 = known.prefix.len();
+        self.caches[0].reset(Some(known.prefix.clone()));
+        let mut none = ();
+        let hook: &mut dyn BlockHook = match self.hook.as_mut() {
+            Some(h) => {
+                h.begin(w0, w0 + body.len())?;
+                h
+            }
+            None => &mut none,
+        };
+        prefill(
+            &self.model,
+            &mut self.scratch,
+            &mut self.caches[0],
+            body,
+            hook,
+        )?;
+        if let Some(h) = self.hook.as_mut() {
+            h.write()?;
+        }
+        let t2 = Instant::now();
+
+        // R+ and R- from the banks (Eq. 10). Branches whose procedures are equal would give
+        // equal logits, and contrastive planning over equal logits is greedy decoding
+        // (decode::choose breaks ties by p+): then one branch runs.
+        let ablation = self.opts.ablation.branches();
+        let (matched, branches) = match self.hook.as_mut() {
+            Some(h) => {
+                self.banks.reconstruct(h.codes(), &mut self.rec)?;
+                let procedure = |p: Procedure| match p {
+                    Procedure::Composed => None,
+                    Procedure::Plus => Some(Polarity::Plus),
+                    Procedure::Minus => Some(Polarity::Minus),
+                };
+                let codes = |p: Option<Polarity>| p.map_or(h.codes(), |p| self.rec.procedure(p));
+                let distinct = ablation
+                    .windows(2)
+                    .any(|w| codes(procedure(w[0])) != codes(procedure(w[1])));
+                let branches = if distinct { ablation.len() } else { 1 };
+                for (seq, &p) in ablation[..branches].iter().enumerate() {
+                    if let Some(p) = procedure(p) {
+                        let r = self.rec.procedure(p);
+                        h.set_procedure(seq, r)?;
+                    }
+                }
+                let matched = (
+                    self.rec.matched_count(Polarity::Plus),
+                    self.rec.matched_count(Polarity::Minus),
+                );
+                (matched, branches)
+            }
+            None => ((0, 0), 1),
+        };
+        let t3 = Instant::now();
+        if branches > 1 {
+            let shared = self.caches[0].freeze();
+            for c in &mut self.caches {
+                c.reset(Some(shared.clone()));
+            }
+        }
+
+        // The plan marker once per branch, one batch: the first plan logits of each.
+        let rows: Vec<Row> = (0..branches)
+            .map(|seq| Row {
+                seq,
+                token: marker[0],
+            })
+            .collect();
+        let mut none = ();
+        let hook: &mut dyn BlockHook = match self.hook.as_mut() {
+            Some(h) => h,
+            None => &mut none,
+        };
+        let mut refs: Vec<&mut KvCache> = self.caches[..branches].iter_mut().collect();
+        self.model
+            .forward(&mut self.scratch, &rows, &mut refs, hook, true)?;
+        let t4 = Instant::now();
+        let decoder = if branches > 1 {
+            &mut self.contrastive
+        } else {
+            &mut self.greedy
+        };
+        let d = decoder.run(
+            &self.model,
+            &mut self.scratch,
+            &mut refs,
+            hook,
+            constraint.as_mut(),
+            &self.stop,
+        )?;
+        let t5 = Instant::now();
+        if let Some(h) = self.hook.as_ref() {
+            h.check()?;
+            self.pending.remember(task_id, &self.rec);
+        }
+        let text = self.tok.decode(&d.tokens)?;
+        let (actions, validation) = check_plan(&task, &text);
+        Ok(PlanOutcome {
+            actions,
+            text,
+            validation,
+            latency: Latency {
+                ground: t1 - t0,
+                prefill: (t2 - t1) + (t4 - t3),
+                reconstruct: t3 - t2,
+                decode: t5 - t4,
+            },
+            tokens_in: w0 + tokens.len(),
+            tokens_out: d.tokens.len(),
+            forced: d.forced,
+            matched,
+            branches,
+            end: d.stop,
+        })
+    }
+
+    /// The environment's verdict on task `task_id`'s plan (Algorithm 2): its R+ joins M+ on
+    /// success, its R- joins M- on failure. Durable in the bank file when this returns Ok.
+    pub fn feedback(
+        &mut self,
+        task_id: TaskId,
+        success: bool,
+    ) -> Result<FeedbackReport, RuntimeError> {
+        let rec = self
+            .pending
+            .take(task_id)
+            .ok_or(RuntimeError::UnknownTask {
+                task: task_id,
+                capacity: self.opts.pending.max(1),
+            })?;
+        let outcome = if success {
+            Outcome::Success
+        } else {
+            Outcome::Failure
+        };
+        Ok(self.banks.feedback(outcome, rec)?)
+    }
+}
