@@ -3,16 +3,21 @@
 //! `bench/backbone/run` runs it beside llama.cpp on the same file, prompt and threads, and
 //! records both under bench/results/.
 //!
+//! With `--step-rows 1,2,4` it instead times one decode step of R sequences (one token
+//! each, every sequence continuing the prompt as a shared prefix: the contrastive branches'
+//! shape) and prints one JSON line per R.
+//!
 //! Usage: cargo bench --bench backbone -- [--model GGUF] [--prompt-file F] [--threads N]
-//!        [--tokens N] [--repeat N]
+//!        [--tokens N] [--repeat N] [--step-rows R,R,...]
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use nesypr::model::generate::{Stop, generate, prefill};
 use nesypr::model::gguf::GgufFile;
 use nesypr::model::kv_cache::KvCache;
-use nesypr::model::llama::Model;
+use nesypr::model::llama::{Model, Row};
 use nesypr::model::tokenizer::Tokenizer;
 
 struct Args {
@@ -21,6 +26,7 @@ struct Args {
     threads: usize,
     tokens: usize,
     repeat: usize,
+    step_rows: Vec<usize>,
 }
 
 fn args() -> Result<Args> {
@@ -33,6 +39,7 @@ fn args() -> Result<Args> {
         threads: 2,
         tokens: 40,
         repeat: 3,
+        step_rows: Vec::new(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -43,6 +50,12 @@ fn args() -> Result<Args> {
             "--threads" => a.threads = value()?.parse()?,
             "--tokens" => a.tokens = value()?.parse()?,
             "--repeat" => a.repeat = value()?.parse()?,
+            "--step-rows" => {
+                a.step_rows = value()?
+                    .split(',')
+                    .map(str::parse)
+                    .collect::<Result<_, _>>()?
+            }
             "--bench" => {}
             other => bail!("unknown argument {other}"),
         }
@@ -58,6 +71,45 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// Times one decode step of `rows` sequences that share the prompt's KV as a prefix, each
+/// feeding one token per step for `a.tokens` steps; prints the best and median step.
+fn step(a: &Args, model: &Model, ids: &[u32], rows: usize) -> Result<()> {
+    let mut scratch = model.scratch(128, rows);
+    let mut first = KvCache::new(model.config(), ids.len());
+    prefill(model, &mut scratch, &mut first, ids, &mut ())?;
+    let shared = first.freeze();
+    let mut caches: Vec<KvCache> = (0..rows)
+        .map(|_| KvCache::with_prefix(model.config(), Arc::clone(&shared), a.tokens))
+        .collect();
+    let batch: Vec<Row> = (0..rows)
+        .map(|seq| Row {
+            seq,
+            token: 30 + seq as u32,
+        })
+        .collect();
+    let mut times = Vec::with_capacity(a.repeat.max(1) * a.tokens);
+    for _ in 0..a.repeat.max(1) {
+        let mut refs: Vec<&mut KvCache> = caches.iter_mut().collect();
+        refs.iter_mut().for_each(|c| c.clear());
+        for _ in 0..a.tokens {
+            let t = Instant::now();
+            model.forward(&mut scratch, &batch, &mut refs, &mut (), true)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    println!(
+        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"step_rows\":{rows},\"prefix_tokens\":{},\"steps\":{},\"best_ms\":{:.2},\"median_ms\":{:.2}}}",
+        model.kernels().isa(),
+        a.threads,
+        ids.len(),
+        times.len(),
+        times[0],
+        times[times.len() / 2],
+    );
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let a = args()?;
     let text = std::fs::read_to_string(&a.prompt_file)
@@ -66,6 +118,15 @@ fn main() -> Result<()> {
     let tokenizer = Tokenizer::from_gguf(&gguf)?;
     let model = Model::load(&gguf, a.threads)?;
     let ids = tokenizer.encode(&text)?;
+    if !a.step_rows.is_empty() {
+        if a.tokens == 0 {
+            bail!("--tokens must be at least 1");
+        }
+        for &rows in &a.step_rows {
+            step(&a, &model, &ids, rows)?;
+        }
+        return Ok(());
+    }
     let mut scratch = model.scratch(128, 1);
     let mut cache = KvCache::new(model.config(), ids.len() + a.tokens);
     let stop = Stop {

@@ -11,6 +11,24 @@
 pub mod mapped;
 pub mod scalar;
 
+/// Calls the instance of a kernel generic over its row count `R` (its last const
+/// parameter) that fits `out.len()`.
+macro_rules! by_rows {
+    ($f:ident $(::<$($g:tt),+>)?, $w:expr, $x:expr, $out:expr) => {
+        // SAFETY: the SIMD modules use it only in the kernels their `kernels()` returns
+        // after checking the CPU features the `target_feature` bodies need; the kernels
+        // check the slices' lengths.
+        unsafe {
+            match $out.len() {
+                1 => $f::<$($($g,)+)? 1>($w, $x, $out),
+                2 => $f::<$($($g,)+)? 2>($w, $x, $out),
+                3 => $f::<$($($g,)+)? 3>($w, $x, $out),
+                _ => $f::<$($($g,)+)? 4>($w, $x, $out),
+            }
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "aarch64")]
@@ -95,11 +113,14 @@ pub fn quantize_act(x: &[f32], out: &mut [ActBlock]) {
     }
 }
 
-/// The dot product of one weight row (raw block bytes) with one quantized activation row.
-pub type DotFn = fn(&[u8], &[ActBlock]) -> f32;
+/// The most activation rows a kernel multiplies with one weight row at a time.
+pub const MAX_ROWS: usize = 4;
 
-/// One weight row against four activation rows stored one after another.
-pub type Dot4Fn = fn(&[u8], &[ActBlock]) -> [f32; 4];
+/// One weight row (raw block bytes) against `out.len()` (1 to [`MAX_ROWS`]) quantized
+/// activation rows stored one after another in `x`: each weight block is loaded and
+/// widened once for all the rows. Row `r`'s result is bit-identical to a call with that
+/// row alone, so that logits do not depend on how rows are batched.
+pub type RowsFn = fn(w: &[u8], x: &[ActBlock], out: &mut [f32]);
 
 /// The instruction set a [`Kernels`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,16 +130,12 @@ pub enum Isa {
     Neon,
 }
 
-/// The dot-product kernels chosen for this CPU, one per weight type.
+/// The dot-product kernels chosen for this CPU, one per weight type (indexed by
+/// `WeightType as usize`).
 #[derive(Clone, Copy)]
 pub struct Kernels {
     isa: Isa,
-    q4_0: DotFn,
-    q4_1: DotFn,
-    q8_0: DotFn,
-    q4_0_x4: Dot4Fn,
-    q4_1_x4: Dot4Fn,
-    q8_0_x4: Dot4Fn,
+    rows: [RowsFn; 3],
 }
 
 impl Kernels {
@@ -139,12 +156,11 @@ impl Kernels {
     pub fn scalar() -> Self {
         Self {
             isa: Isa::Scalar,
-            q4_0: scalar::dot_q4_0,
-            q4_1: scalar::dot_q4_1,
-            q8_0: scalar::dot_q8_0,
-            q4_0_x4: scalar::dot4::<{ WeightType::Q4_0 as u8 }>,
-            q4_1_x4: scalar::dot4::<{ WeightType::Q4_1 as u8 }>,
-            q8_0_x4: scalar::dot4::<{ WeightType::Q8_0 as u8 }>,
+            rows: [
+                scalar::rows::<{ WeightType::Q4_0 as u8 }>,
+                scalar::rows::<{ WeightType::Q4_1 as u8 }>,
+                scalar::rows::<{ WeightType::Q8_0 as u8 }>,
+            ],
         }
     }
 
@@ -152,28 +168,27 @@ impl Kernels {
         self.isa
     }
 
-    pub fn dot(&self, ty: WeightType) -> DotFn {
-        match ty {
-            WeightType::Q4_0 => self.q4_0,
-            WeightType::Q4_1 => self.q4_1,
-            WeightType::Q8_0 => self.q8_0,
-        }
+    /// The kernel of weight type `ty`.
+    pub fn rows(&self, ty: WeightType) -> RowsFn {
+        self.rows[ty as usize]
     }
 
-    pub fn dot4(&self, ty: WeightType) -> Dot4Fn {
-        match ty {
-            WeightType::Q4_0 => self.q4_0_x4,
-            WeightType::Q4_1 => self.q4_1_x4,
-            WeightType::Q8_0 => self.q8_0_x4,
-        }
+    /// One weight row times one activation row.
+    pub fn dot(&self, ty: WeightType, w: &[u8], x: &[ActBlock]) -> f32 {
+        let mut out = [0f32];
+        self.rows(ty)(w, x, &mut out);
+        out[0]
     }
 }
 
-/// Activation rows handled together against one slice of weight rows, so that the weights
-/// are read from cache, not memory, for every row but the first.
-const ROW_TILE: usize = 8;
-/// Weight rows per task in the single-row (decode) case.
+/// Weight rows per task when a matmul has at most [`MAX_ROWS`] rows (decode): small, so
+/// that two threads get even shares of a 576-row matrix.
+const DECODE_TILE: usize = 16;
+/// Weight rows per task for more rows (prefill): a slice that stays in L1 while the
+/// task's activation rows are multiplied with it.
 const COL_TILE: usize = 64;
+/// Activation rows per task for more rows than [`MAX_ROWS`].
+const ROW_TILE: usize = 32;
 
 /// `out[m][n] = Σ_k w[n][k] · x[m][k]` for a weight matrix of `n` rows × `k` columns stored
 /// as `ty` blocks in `w`, and `m` activation rows of `k / 32` blocks each in `x`.
@@ -186,50 +201,8 @@ pub fn matmul(
     x: &[ActBlock],
     out: &mut [f32],
 ) {
-    let row_bytes = ty.row_bytes(k);
-    let kb = k / BLOCK;
-    debug_assert_eq!(w.len(), n * row_bytes);
-    debug_assert_eq!(x.len(), m * kb);
     debug_assert_eq!(out.len(), m * n);
-    let (dot, dot4) = (kernels.dot(ty), kernels.dot4(ty));
-    if m == 1 {
-        // Decode: split the weight rows between the threads.
-        out.par_chunks_mut(COL_TILE).enumerate().for_each(|(t, o)| {
-            let n0 = t * COL_TILE;
-            for (j, v) in o.iter_mut().enumerate() {
-                let row = &w[(n0 + j) * row_bytes..(n0 + j + 1) * row_bytes];
-                *v = dot(row, x);
-            }
-        });
-        return;
-    }
-    // Prefill: each task takes a tile of activation rows and walks all weight rows in
-    // slices that stay in L1 while the tile's rows are multiplied with them.
-    out.par_chunks_mut(ROW_TILE * n)
-        .zip(x.par_chunks(ROW_TILE * kb))
-        .for_each(|(o, xt)| {
-            let rows = xt.len() / kb;
-            for n0 in (0..n).step_by(COL_TILE) {
-                let n1 = (n0 + COL_TILE).min(n);
-                let mut r = 0;
-                while r + 4 <= rows {
-                    let x4 = &xt[r * kb..(r + 4) * kb];
-                    for j in n0..n1 {
-                        let v = dot4(&w[j * row_bytes..(j + 1) * row_bytes], x4);
-                        for (i, v) in v.into_iter().enumerate() {
-                            o[(r + i) * n + j] = v;
-                        }
-                    }
-                    r += 4;
-                }
-                for r in r..rows {
-                    let xr = &xt[r * kb..(r + 1) * kb];
-                    for j in n0..n1 {
-                        o[r * n + j] = dot(&w[j * row_bytes..(j + 1) * row_bytes], xr);
-                    }
-                }
-            }
-        });
+    matmul_fused(kernels, (m, k), x, &mut [Part { ty, w, out }]);
 }
 
 /// One matrix of a [`matmul_fused`]: its type, its blocks (`out.len() / m` rows) and where
@@ -240,30 +213,69 @@ pub struct Part<'a> {
     pub out: &'a mut [f32],
 }
 
-/// Several matrices applied to the same activations (q, k and v; gate and up). For one row
-/// (decode) all their row slices go to the threads in one parallel pass instead of one pass
-/// per matrix; for more rows each matrix is a [`matmul`].
+/// Several matrices applied to the same `m` activation rows (q, k and v; gate and up), in
+/// one parallel pass: one wait for the threads per group, not per matrix. Each task takes
+/// a tile of weight rows and multiplies every weight row of it with up to [`MAX_ROWS`]
+/// activation rows at once, so a batch of two rows (the contrastive branches) reads and
+/// widens the weights once.
 pub fn matmul_fused(kernels: &Kernels, (m, k): (usize, usize), x: &[ActBlock], parts: &mut [Part]) {
-    if m > 1 {
-        for p in parts.iter_mut() {
-            let n = p.out.len() / m;
-            matmul(kernels, p.ty, p.w, (m, n, k), x, p.out);
-        }
-        return;
-    }
+    let kb = k / BLOCK;
+    debug_assert_eq!(x.len(), m * kb);
+    let (col_tile, row_tile) = if m <= MAX_ROWS {
+        (DECODE_TILE, MAX_ROWS)
+    } else {
+        (COL_TILE, ROW_TILE)
+    };
+    let row_tiles = m.div_ceil(row_tile);
     parts.par_iter_mut().for_each(|p| {
-        let (dot, row_bytes) = (kernels.dot(p.ty), p.ty.row_bytes(k));
-        let w = p.w;
-        p.out
-            .par_chunks_mut(COL_TILE)
-            .enumerate()
-            .for_each(|(t, o)| {
-                let n0 = t * COL_TILE;
-                for (j, v) in o.iter_mut().enumerate() {
-                    *v = dot(&w[(n0 + j) * row_bytes..(n0 + j + 1) * row_bytes], x);
+        let n = p.out.len() / m;
+        let row_bytes = p.ty.row_bytes(k);
+        debug_assert_eq!(p.w.len(), n * row_bytes);
+        let (rows_fn, w) = (kernels.rows(p.ty), p.w);
+        let out = SharedOut::new(p.out);
+        let col_tiles = n.div_ceil(col_tile);
+        (0..col_tiles * row_tiles).into_par_iter().for_each(|t| {
+            let (j0, r0) = ((t % col_tiles) * col_tile, (t / col_tiles) * row_tile);
+            let (j1, r1) = ((j0 + col_tile).min(n), (r0 + row_tile).min(m));
+            for r in (r0..r1).step_by(MAX_ROWS) {
+                let g = (r1 - r).min(MAX_ROWS);
+                let xs = &x[r * kb..(r + g) * kb];
+                for j in j0..j1 {
+                    let mut o = [0f32; MAX_ROWS];
+                    rows_fn(&w[j * row_bytes..(j + 1) * row_bytes], xs, &mut o[..g]);
+                    for (i, &v) in o[..g].iter().enumerate() {
+                        // SAFETY: task t alone writes rows r0..r1 × columns j0..j1.
+                        unsafe { out.set((r + i) * n + j, v) };
+                    }
                 }
-            });
+            }
+        });
     });
+}
+
+/// A matmul's output, written by its tasks at disjoint indices.
+struct SharedOut {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: tasks write disjoint elements (see `set`), and the slice outlives them.
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    fn new(out: &mut [f32]) -> Self {
+        Self {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+        }
+    }
+
+    /// SAFETY: no other task reads or writes element `i` while the pass runs.
+    unsafe fn set(&self, i: usize, v: f32) {
+        assert!(i < self.len);
+        // SAFETY: in bounds (checked above); exclusive by the caller's contract.
+        unsafe { *self.ptr.add(i) = v };
+    }
 }
 
 /// Dequantizes one row of `ty` blocks into `out`.
@@ -353,7 +365,7 @@ pub(crate) mod tests {
                 .collect();
             let want: f64 = w.iter().zip(&x).map(|(a, b)| *a as f64 * *b as f64).sum();
             let scale: f64 = w.iter().zip(&x).map(|(a, b)| (*a * *b).abs() as f64).sum();
-            let got = Kernels::scalar().dot(ty)(&row, &act) as f64;
+            let got = Kernels::scalar().dot(ty, &row, &act) as f64;
             assert!(
                 (got - want).abs() <= 1e-5 * scale,
                 "{ty:?}: {got} vs {want}"
@@ -386,8 +398,8 @@ pub(crate) mod tests {
                         })
                         .sum::<f32>()
                         + act.iter().map(|b| b.s.abs()).sum::<f32>();
-                    let a = simd.dot(ty)(&row, &act);
-                    let b = reference.dot(ty)(&row, &act);
+                    let a = simd.dot(ty, &row, &act);
+                    let b = reference.dot(ty, &row, &act);
                     assert!(
                         (a - b).abs() <= 1e-5 * scale.max(1e-3),
                         "{:?} {ty:?} cols {cols}: {a} vs {b}",
@@ -413,22 +425,32 @@ pub(crate) mod tests {
         assert_eq!(Kernels::scalar().isa(), Isa::Scalar);
     }
 
-    /// The four-row kernels give exactly the single-row results, so that a prompt gives
-    /// the same logits however it is split into batches.
+    /// The multi-row kernels give exactly the single-row results for every row count, so
+    /// that a prompt gives the same logits however it is split into batches, and a batch of
+    /// two branches the same as each branch alone.
     #[test]
-    fn four_row_kernels_equal_single_rows() {
+    fn multi_row_kernels_equal_single_rows() {
         let mut rng = Lcg(9);
         for kernels in [Kernels::detect(), Kernels::scalar()] {
             for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
-                let row = random_row(&mut rng, ty, 576);
-                let x: Vec<ActBlock> = (0..4).flat_map(|_| random_act(&mut rng, 576)).collect();
-                let four = kernels.dot4(ty)(&row, &x);
-                for (r, v) in four.iter().enumerate() {
-                    assert_eq!(
-                        *v,
-                        kernels.dot(ty)(&row, &x[r * 18..(r + 1) * 18]),
-                        "{ty:?} row {r}"
-                    );
+                for cols in [32, 64, 96, 576] {
+                    let kb = cols / BLOCK;
+                    let row = random_row(&mut rng, ty, cols);
+                    let x: Vec<ActBlock> = (0..MAX_ROWS)
+                        .flat_map(|_| random_act(&mut rng, cols))
+                        .collect();
+                    for g in 1..=MAX_ROWS {
+                        let mut out = [0f32; MAX_ROWS];
+                        kernels.rows(ty)(&row, &x[..g * kb], &mut out[..g]);
+                        for (r, v) in out[..g].iter().enumerate() {
+                            assert_eq!(
+                                *v,
+                                kernels.dot(ty, &row, &x[r * kb..(r + 1) * kb]),
+                                "{:?} {ty:?} cols {cols}, {g} rows, row {r}",
+                                kernels.isa()
+                            );
+                        }
+                    }
                 }
             }
         }
@@ -445,7 +467,7 @@ pub(crate) mod tests {
         let w2: Vec<u8> = (0..9)
             .flat_map(|_| random_row(&mut rng, WeightType::Q8_0, k))
             .collect();
-        for m in [1, 5] {
+        for m in [1, 2, 5, 40] {
             let x: Vec<ActBlock> = (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
             let (mut a1, mut a2) = (vec![0f32; m * 70], vec![0f32; m * 9]);
             let (mut b1, mut b2) = (a1.clone(), a2.clone());
@@ -477,14 +499,14 @@ pub(crate) mod tests {
         let (n, k) = (130, 96);
         for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
             let w: Vec<u8> = (0..n).flat_map(|_| random_row(&mut rng, ty, k)).collect();
-            for m in [1, 3, 8, 19] {
+            for m in [1, 2, 3, 4, 5, 8, 19, 33, 70] {
                 let x: Vec<ActBlock> = (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
                 let mut out = vec![0f32; m * n];
                 matmul(&kernels, ty, &w, (m, n, k), &x, &mut out);
                 let rb = ty.row_bytes(k);
                 for r in 0..m {
                     for j in 0..n {
-                        let want = kernels.dot(ty)(&w[j * rb..(j + 1) * rb], &x[r * 3..r * 3 + 3]);
+                        let want = kernels.dot(ty, &w[j * rb..(j + 1) * rb], &x[r * 3..r * 3 + 3]);
                         assert_eq!(out[r * n + j], want);
                     }
                 }

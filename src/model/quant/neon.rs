@@ -14,18 +14,20 @@ use super::{ActBlock, Isa, Kernels};
 pub fn kernels() -> Option<Kernels> {
     std::arch::is_aarch64_feature_detected!("neon").then_some(Kernels {
         isa: Isa::Neon,
-        q4_0: dot_q4_0,
-        q4_1: dot_q4_1,
-        q8_0: dot_q8_0,
-        q4_0_x4: |w, x| four(dot_q4_0, w, x),
-        q4_1_x4: |w, x| four(dot_q4_1, w, x),
-        q8_0_x4: |w, x| four(dot_q8_0, w, x),
+        rows: [
+            |w, x, out| each_row(dot_q4_0, w, x, out),
+            |w, x, out| each_row(dot_q4_1, w, x, out),
+            |w, x, out| each_row(dot_q8_0, w, x, out),
+        ],
     })
 }
 
-fn four(dot: fn(&[u8], &[ActBlock]) -> f32, w: &[u8], x: &[ActBlock]) -> [f32; 4] {
-    let kb = x.len() / 4;
-    [0, 1, 2, 3].map(|r| dot(w, &x[r * kb..(r + 1) * kb]))
+/// One single-row dot per activation row (the weights are widened again for each).
+fn each_row(dot: fn(&[u8], &[ActBlock]) -> f32, w: &[u8], x: &[ActBlock], out: &mut [f32]) {
+    let kb = x.len() / out.len();
+    for (o, xr) in out.iter_mut().zip(x.chunks_exact(kb)) {
+        *o = dot(w, xr);
+    }
 }
 
 /// Σ w·a over 32 signed bytes, exact.

@@ -82,14 +82,16 @@ pub fn dequantize_q8_0(row: &[u8], out: &mut [f32]) {
     }
 }
 
-/// One weight row against four activation rows: four single dots, in the same order as
-/// the SIMD kernels' rows (`TY` is a [`WeightType`] as `u8`).
-pub fn dot4<const TY: u8>(w: &[u8], x: &[ActBlock]) -> [f32; 4] {
+/// One weight row against `out.len()` activation rows stored one after another: one
+/// single-row dot per row (`TY` is a [`WeightType`] as `u8`).
+pub fn rows<const TY: u8>(w: &[u8], x: &[ActBlock], out: &mut [f32]) {
     let dot = match TY {
         t if t == WeightType::Q4_0 as u8 => dot_q4_0,
         t if t == WeightType::Q4_1 as u8 => dot_q4_1,
         _ => dot_q8_0,
     };
-    let kb = x.len() / 4;
-    [0, 1, 2, 3].map(|r| dot(w, &x[r * kb..(r + 1) * kb]))
+    let kb = x.len() / out.len();
+    for (o, xr) in out.iter_mut().zip(x.chunks_exact(kb)) {
+        *o = dot(w, xr);
+    }
 }
