@@ -8,7 +8,7 @@
 //! shape) and prints one JSON line per R.
 //!
 //! Usage: cargo bench --bench backbone -- [--model GGUF] [--prompt-file F] [--threads N]
-//!        [--tokens N] [--repeat N] [--step-rows R,R,...]
+//!        [--tokens N] [--repeat N] [--step-rows R,R,...] [--kernels Avx2|Avx512Vnni|Scalar]
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -18,6 +18,7 @@ use nesypr::model::generate::{Stop, generate, prefill};
 use nesypr::model::gguf::GgufFile;
 use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::{Model, Row};
+use nesypr::model::quant::Kernels;
 use nesypr::model::tokenizer::Tokenizer;
 
 struct Args {
@@ -27,6 +28,9 @@ struct Args {
     tokens: usize,
     repeat: usize,
     step_rows: Vec<usize>,
+    /// Kernel set by name (`Kernels::available()`'s `Isa`, e.g. `Avx2`); the fastest if
+    /// unset.
+    kernels: Option<String>,
 }
 
 fn args() -> Result<Args> {
@@ -40,6 +44,7 @@ fn args() -> Result<Args> {
         tokens: 40,
         repeat: 3,
         step_rows: Vec::new(),
+        kernels: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -56,6 +61,7 @@ fn args() -> Result<Args> {
                     .map(str::parse)
                     .collect::<Result<_, _>>()?
             }
+            "--kernels" => a.kernels = Some(value()?),
             "--bench" => {}
             other => bail!("unknown argument {other}"),
         }
@@ -69,6 +75,19 @@ fn peak_rss() -> Option<u64> {
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb * 1024)
+}
+
+/// CPU time of this process (all threads) in seconds, from `/proc/self/stat` (clock ticks
+/// of 10 ms): on a shared machine it measures the work of a step where wall time also
+/// counts the time other processes held the cores.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat
+        .get(stat.rfind(')')? + 2..)?
+        .split_whitespace()
+        .collect();
+    let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
 }
 
 /// Times one decode step of `rows` sequences that share the prompt's KV as a prefix, each
@@ -88,6 +107,7 @@ fn step(a: &Args, model: &Model, ids: &[u32], rows: usize) -> Result<()> {
         })
         .collect();
     let mut times = Vec::with_capacity(a.repeat.max(1) * a.tokens);
+    let cpu0 = cpu_seconds().unwrap_or(0.0);
     for _ in 0..a.repeat.max(1) {
         let mut refs: Vec<&mut KvCache> = caches.iter_mut().collect();
         refs.iter_mut().for_each(|c| c.clear());
@@ -97,9 +117,10 @@ fn step(a: &Args, model: &Model, ids: &[u32], rows: usize) -> Result<()> {
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
+    let cpu_ms = (cpu_seconds().unwrap_or(0.0) - cpu0) * 1e3 / times.len() as f64;
     times.sort_by(f64::total_cmp);
     println!(
-        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"step_rows\":{rows},\"prefix_tokens\":{},\"steps\":{},\"best_ms\":{:.2},\"median_ms\":{:.2}}}",
+        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"step_rows\":{rows},\"prefix_tokens\":{},\"steps\":{},\"best_ms\":{:.2},\"median_ms\":{:.2},\"cpu_ms\":{cpu_ms:.2}}}",
         model.kernels().isa(),
         a.threads,
         ids.len(),
@@ -116,7 +137,14 @@ fn main() -> Result<()> {
         .with_context(|| format!("reading {}", a.prompt_file.display()))?;
     let gguf = GgufFile::open(&a.model)?;
     let tokenizer = Tokenizer::from_gguf(&gguf)?;
-    let model = Model::load(&gguf, a.threads)?;
+    let kernels = match &a.kernels {
+        None => Kernels::detect(),
+        Some(name) => Kernels::available()
+            .into_iter()
+            .find(|k| format!("{:?}", k.isa()) == *name)
+            .with_context(|| format!("kernels {name} do not run on this CPU"))?,
+    };
+    let model = Model::load_with(&gguf, a.threads, kernels)?;
     let ids = tokenizer.encode(&text)?;
     if !a.step_rows.is_empty() {
         if a.tokens == 0 {

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::gguf::{GgufError, GgufFile};
 use super::kv_cache::KvCache;
-use super::quant::{self, ActBlock, BLOCK, Kernels, Part, WeightType};
+use super::quant::{self, ActBlock, BLOCK, Isa, Kernels, Part, WeightType};
 
 /// What can go wrong when loading or running the model.
 #[derive(Debug, thiserror::Error)]
@@ -594,8 +594,9 @@ impl Model {
         self.matmul(&self.output, m, &s.act, &mut s.logits);
     }
 
-    /// Causal grouped-query attention of every row over its cache, with a one-pass
-    /// (online) softmax so that no score buffer is needed.
+    /// Causal grouped-query attention of every row over its cache, one task per (row,
+    /// head), with a softmax that is online across chunks of positions (no score buffer
+    /// beyond a chunk).
     fn attention(&self, layer: usize, s: &mut Scratch, caches: &[&mut KvCache]) {
         let c = &self.cfg;
         let (hd, qd, heads) = (c.head_dim, c.q_dim(), c.heads);
@@ -604,37 +605,100 @@ impl Model {
         let scale = 1.0 / (hd as f32).sqrt();
         let (rows, q) = (&s.rows, &s.q);
         let n = rows.len();
+        let isa = self.kernels.isa();
         s.att[..n * qd]
             .par_chunks_mut(hd)
             .enumerate()
             .for_each(|(i, out)| {
                 let (r, h) = (i / heads, i % heads);
                 let info = rows[r];
-                let q = &q[r * qd + h * hd..r * qd + (h + 1) * hd];
-                let g = (h / group) * hd;
-                let mut acc = [0f32; MAX_HEAD_DIM];
-                let acc = &mut acc[..hd];
-                let (mut max, mut sum) = (f32::NEG_INFINITY, 0f32);
-                for (ks, vs) in caches[info.seq].segments(layer, info.pos + 1) {
-                    for (k, v) in ks.chunks_exact(kvd).zip(vs.chunks_exact(kvd)) {
-                        let score = dot(q, &k[g..g + hd]) * scale;
-                        if score > max {
-                            let shrink = (max - score).exp();
-                            sum *= shrink;
-                            acc.iter_mut().for_each(|a| *a *= shrink);
-                            max = score;
-                        }
-                        let w = (score - max).exp();
-                        sum += w;
-                        for (a, &x) in acc.iter_mut().zip(&v[g..g + hd]) {
-                            *a += w * x;
-                        }
-                    }
-                }
-                for (o, a) in out.iter_mut().zip(acc.iter()) {
-                    *o = a / sum;
-                }
+                let head = Head {
+                    q: &q[r * qd + h * hd..r * qd + (h + 1) * hd],
+                    kv: caches[info.seq].segments(layer, info.pos + 1),
+                    at: (h / group) * hd,
+                    kv_dim: kvd,
+                    scale,
+                };
+                attend(isa, &head, out);
             });
+    }
+}
+
+/// Positions whose scores are computed before their softmax weights: the running maximum
+/// (and the accumulator's rescale) changes once per chunk, not per position.
+const SCORE_CHUNK: usize = 32;
+
+/// One query head against the keys and values of a cache (prefix and own segment).
+struct Head<'a> {
+    q: &'a [f32],
+    kv: [(&'a [f32], &'a [f32]); 2],
+    /// Offset of the head's KV head in a cache row.
+    at: usize,
+    kv_dim: usize,
+    scale: f32,
+}
+
+/// [`attend_head`], compiled a second time with AVX2 and FMA where the CPU has them.
+fn attend(isa: Isa, head: &Head, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if isa != Isa::Scalar {
+        // SAFETY: non-scalar kernels on x86-64 are chosen only where AVX2 and FMA run.
+        unsafe { attend_avx2(head, out) };
+        return;
+    }
+    let _ = isa;
+    attend_head(head, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn attend_avx2(head: &Head, out: &mut [f32]) {
+    attend_head(head, out);
+}
+
+/// softmax(q·K / √hd) · V over positions `0..n`, in chunks of [`SCORE_CHUNK`] absolute
+/// positions, so that the result does not depend on where the prefix ends.
+#[inline(always)]
+fn attend_head(head: &Head, out: &mut [f32]) {
+    let (hd, kvd, g) = (head.q.len(), head.kv_dim, head.at);
+    let [(pk, pv), (ok, ov)] = head.kv;
+    let plen = pk.len() / kvd;
+    let n = plen + ok.len() / kvd;
+    let row = |p: usize| {
+        let (k, v, o) = if p < plen {
+            (pk, pv, p * kvd)
+        } else {
+            (ok, ov, (p - plen) * kvd)
+        };
+        (&k[o + g..o + g + hd], &v[o + g..o + g + hd])
+    };
+    let mut acc = [0f32; MAX_HEAD_DIM];
+    let acc = &mut acc[..hd];
+    let mut scores = [0f32; SCORE_CHUNK];
+    let (mut max, mut sum) = (f32::NEG_INFINITY, 0f32);
+    for c0 in (0..n).step_by(SCORE_CHUNK) {
+        let c1 = (c0 + SCORE_CHUNK).min(n);
+        let mut cmax = f32::NEG_INFINITY;
+        for (p, sc) in (c0..c1).zip(scores.iter_mut()) {
+            *sc = dot(head.q, row(p).0) * head.scale;
+            cmax = cmax.max(*sc);
+        }
+        if cmax > max {
+            let shrink = (max - cmax).exp();
+            sum *= shrink;
+            acc.iter_mut().for_each(|a| *a *= shrink);
+            max = cmax;
+        }
+        for (p, &sc) in (c0..c1).zip(scores.iter()) {
+            let w = (sc - max).exp();
+            sum += w;
+            for (a, &x) in acc.iter_mut().zip(row(p).1) {
+                *a += w * x;
+            }
+        }
+    }
+    for (o, a) in out.iter_mut().zip(acc.iter()) {
+        *o = a / sum;
     }
 }
 
@@ -709,7 +773,7 @@ impl Loader<'_> {
 }
 
 /// Σ a·b with eight independent accumulators, so that the compiler vectorizes it.
-#[inline]
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));

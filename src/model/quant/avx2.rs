@@ -25,7 +25,7 @@ pub fn kernels() -> Option<Kernels> {
 }
 
 #[inline(always)]
-unsafe fn f16_at(p: *const u8) -> f32 {
+pub(super) unsafe fn f16_at(p: *const u8) -> f32 {
     // SAFETY: the caller passes a pointer to two readable bytes; F16C is enabled.
     unsafe {
         let bits = (p as *const u16).read_unaligned();

@@ -31,6 +31,8 @@ macro_rules! by_rows {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 #[cfg(target_arch = "aarch64")]
 mod neon;
 
@@ -127,6 +129,8 @@ pub type RowsFn = fn(w: &[u8], x: &[ActBlock], out: &mut [f32]);
 pub enum Isa {
     Scalar,
     Avx2,
+    /// AVX-512 F/BW/DQ/VL with VNNI (`vpdpbusd`).
+    Avx512Vnni,
     Neon,
 }
 
@@ -141,15 +145,19 @@ pub struct Kernels {
 impl Kernels {
     /// The fastest kernels this CPU runs.
     pub fn detect() -> Self {
+        Self::available()[0]
+    }
+
+    /// Every kernel set this CPU runs, fastest first, the scalar reference last (tests
+    /// check each against it; benchmarks compare them).
+    pub fn available() -> Vec<Self> {
+        let mut all = Vec::with_capacity(3);
         #[cfg(target_arch = "x86_64")]
-        if let Some(k) = avx2::kernels() {
-            return k;
-        }
+        all.extend(avx512::kernels().into_iter().chain(avx2::kernels()));
         #[cfg(target_arch = "aarch64")]
-        if let Some(k) = neon::kernels() {
-            return k;
-        }
-        Self::scalar()
+        all.extend(neon::kernels());
+        all.push(Self::scalar());
+        all
     }
 
     /// The portable reference kernels.
@@ -373,38 +381,39 @@ pub(crate) mod tests {
         }
     }
 
-    /// The detected (SIMD) kernels equal the scalar reference within 1e-5 of Σ|w·x|: the
-    /// integer sums are exact, only the order of the float accumulation differs.
+    /// Every SIMD kernel this CPU runs equals the scalar reference within 1e-5 of Σ|w·x|:
+    /// the integer sums are exact, only the order of the float accumulation differs.
     #[test]
-    fn detected_kernels_match_scalar_reference() {
-        let simd = Kernels::detect();
+    fn simd_kernels_match_scalar_reference() {
         let reference = Kernels::scalar();
         let mut rng = Lcg(3);
-        for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
-            for cols in [32, 64, 96, 576, 1536] {
-                for _ in 0..20 {
-                    let row = random_row(&mut rng, ty, cols);
-                    let act = random_act(&mut rng, cols);
-                    let mut w = vec![0f32; cols];
-                    dequantize_row(ty, &row, &mut w);
-                    let scale: f32 = act
-                        .iter()
-                        .enumerate()
-                        .flat_map(|(i, b)| {
-                            let w = &w;
-                            b.qs.iter()
-                                .enumerate()
-                                .map(move |(j, &q)| (w[i * BLOCK + j] * b.d * q as f32).abs())
-                        })
-                        .sum::<f32>()
-                        + act.iter().map(|b| b.s.abs()).sum::<f32>();
-                    let a = simd.dot(ty, &row, &act);
-                    let b = reference.dot(ty, &row, &act);
-                    assert!(
-                        (a - b).abs() <= 1e-5 * scale.max(1e-3),
-                        "{:?} {ty:?} cols {cols}: {a} vs {b}",
-                        simd.isa()
-                    );
+        for simd in Kernels::available() {
+            for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+                for cols in [32, 64, 96, 576, 1536] {
+                    for _ in 0..20 {
+                        let row = random_row(&mut rng, ty, cols);
+                        let act = random_act(&mut rng, cols);
+                        let mut w = vec![0f32; cols];
+                        dequantize_row(ty, &row, &mut w);
+                        let scale: f32 = act
+                            .iter()
+                            .enumerate()
+                            .flat_map(|(i, b)| {
+                                let w = &w;
+                                b.qs.iter()
+                                    .enumerate()
+                                    .map(move |(j, &q)| (w[i * BLOCK + j] * b.d * q as f32).abs())
+                            })
+                            .sum::<f32>()
+                            + act.iter().map(|b| b.s.abs()).sum::<f32>();
+                        let a = simd.dot(ty, &row, &act);
+                        let b = reference.dot(ty, &row, &act);
+                        assert!(
+                            (a - b).abs() <= 1e-5 * scale.max(1e-3),
+                            "{:?} {ty:?} cols {cols}: {a} vs {b}",
+                            simd.isa()
+                        );
+                    }
                 }
             }
         }
@@ -416,11 +425,13 @@ pub(crate) mod tests {
         #[cfg(target_arch = "aarch64")]
         assert_eq!(Kernels::detect().isa(), Isa::Neon);
         #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx2")
-            && is_x86_feature_detected!("fma")
-            && is_x86_feature_detected!("f16c")
         {
-            assert_eq!(Kernels::detect().isa(), Isa::Avx2);
+            let isas: Vec<Isa> = Kernels::available().iter().map(|k| k.isa()).collect();
+            if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
+                assert_eq!(isas, [Isa::Avx512Vnni, Isa::Avx2, Isa::Scalar]);
+            } else if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                assert_eq!(isas, [Isa::Avx2, Isa::Scalar]);
+            }
         }
         assert_eq!(Kernels::scalar().isa(), Isa::Scalar);
     }
@@ -431,7 +442,7 @@ pub(crate) mod tests {
     #[test]
     fn multi_row_kernels_equal_single_rows() {
         let mut rng = Lcg(9);
-        for kernels in [Kernels::detect(), Kernels::scalar()] {
+        for kernels in Kernels::available() {
             for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
                 for cols in [32, 64, 96, 576] {
                     let kb = cols / BLOCK;
