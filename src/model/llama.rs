@@ -638,29 +638,44 @@ struct Head<'a> {
     scale: f32,
 }
 
-/// [`attend_head`], compiled a second time with AVX2 and FMA where the CPU has them.
+/// [`attend_head`], compiled a second time with AVX2 and FMA where the CPU has them, and
+/// specialized for 64-dimensional heads (SmolLM2, Qwen2.5, Llama-3.2), whose accumulator
+/// then stays in registers.
 fn attend(isa: Isa, head: &Head, out: &mut [f32]) {
+    let d64 = head.q.len() == 64;
     #[cfg(target_arch = "x86_64")]
     if isa != Isa::Scalar {
         // SAFETY: non-scalar kernels on x86-64 are chosen only where AVX2 and FMA run.
-        unsafe { attend_avx2(head, out) };
+        unsafe {
+            if d64 {
+                attend_avx2::<64>(head, out)
+            } else {
+                attend_avx2::<0>(head, out)
+            }
+        };
         return;
     }
     let _ = isa;
-    attend_head(head, out);
+    if d64 {
+        attend_head::<64>(head, out)
+    } else {
+        attend_head::<0>(head, out)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn attend_avx2(head: &Head, out: &mut [f32]) {
-    attend_head(head, out);
+unsafe fn attend_avx2<const HD: usize>(head: &Head, out: &mut [f32]) {
+    attend_head::<HD>(head, out);
 }
 
 /// softmax(q·K / √hd) · V over positions `0..n`, in chunks of [`SCORE_CHUNK`] absolute
-/// positions, so that the result does not depend on where the prefix ends.
+/// positions, so that the result does not depend on where the prefix ends. `HD` is the
+/// head dimension when known at compile time, 0 otherwise.
 #[inline(always)]
-fn attend_head(head: &Head, out: &mut [f32]) {
-    let (hd, kvd, g) = (head.q.len(), head.kv_dim, head.at);
+fn attend_head<const HD: usize>(head: &Head, out: &mut [f32]) {
+    let hd = if HD == 0 { head.q.len() } else { HD };
+    let (kvd, g) = (head.kv_dim, head.at);
     let [(pk, pv), (ok, ov)] = head.kv;
     let plen = pk.len() / kvd;
     let n = plen + ok.len() / kvd;
