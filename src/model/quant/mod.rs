@@ -4,15 +4,18 @@
 //! Every supported weight type (Q4_0, Q4_1, Q8_0, the GGML block formats) is multiplied
 //! with activations quantized to 8 bits per block of 32 ([`ActBlock`]), as llama.cpp does:
 //! the inner products are exact integer sums, only the per-block scales are floats.
-//! [`Kernels`] picks the fastest implementation the CPU supports once (AVX2 on x86-64,
-//! NEON on aarch64, portable scalar code elsewhere); `scalar` is the reference the SIMD
-//! kernels are tested against.
+//! [`Kernels`] picks the fastest implementation the CPU supports once (AVX-512 VNNI, else
+//! AVX2, on x86-64; NEON on aarch64; portable scalar code elsewhere); `scalar` is the
+//! reference the SIMD kernels are tested against. Every kernel multiplies one weight row
+//! with up to [`MAX_ROWS`] activation rows at once, so that batched rows (a prefill, the
+//! two contrastive branches) read and widen each weight block once.
 
 pub mod mapped;
 pub mod scalar;
 
 /// Calls the instance of a kernel generic over its row count `R` (its last const
 /// parameter) that fits `out.len()`.
+#[cfg(target_arch = "x86_64")]
 macro_rules! by_rows {
     ($f:ident $(::<$($g:tt),+>)?, $w:expr, $x:expr, $out:expr) => {
         // SAFETY: the SIMD modules use it only in the kernels their `kernels()` returns
