@@ -2,12 +2,16 @@
 CARGO ?= cargo
 ASSETS ?= assets
 GGUF := $(ASSETS)/smollm2/SmolLM2-135M-Instruct.Q4_1.gguf
+BUNDLE ?= models/minecraft
+DEMO_DOMAIN := $(ASSETS)/pddlgym/minecraft.pddl
+DEMO_PROBLEM ?= $(ASSETS)/pddlgym/minecraft_test/test_problem0.pddl
 
 .PHONY: demo test assets build
 
-## Fetch assets, build in release, run the main job on the default model.
+## Fetch assets, build in release, run the main job on the default model: a whole plan
+## for a PDDLGym minecraft test problem in one inference, with contrastive planning.
 demo: assets build
-	target/release/nesypr inspect $(GGUF)
+	target/release/nesypr plan --bundle $(BUNDLE) $(DEMO_DOMAIN) $(DEMO_PROBLEM)
 
 ## Fetch assets and run the whole test suite.
 test: assets

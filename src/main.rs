@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, pddl, runtime, train};
+use nesypr::{pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -251,59 +251,38 @@ fn run(cli: Cli) -> Result<ExitCode> {
             verbose,
             threads,
         } => {
-            let (b, gguf_path) = bundle::Bundle::open(&dir, None)?;
-            let cfg: train::TrainConfig = toml::from_str(&b.manifest.training.config)?;
-            let gguf = GgufFile::open(&gguf_path)?;
-            let tok = Tokenizer::from_gguf(&gguf)?;
-            let lm = Model::load(&gguf, threads)?;
-            let mut metrics = Vec::new();
+            let opts = runtime::RuntimeOptions {
+                ablation: nesypr::decode::Ablation::WithoutCp,
+                without_memory: no_memory,
+                threads,
+                max_plan_tokens: max_tokens,
+                ..runtime::RuntimeOptions::default()
+            };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
-            for d in &cfg.domains {
-                let folder = if split == "train" { &d.train } else { &d.test };
-                let w = (!no_memory).then_some(&b.weights);
-                let s = train::score::score_split(
-                    &lm,
-                    &tok,
-                    w,
-                    train::score::Split {
-                        domain: &d.domain,
-                        folder,
-                        limit,
-                        max_tokens,
-                    },
-                    &mut |p| {
-                        if verbose {
-                            eprintln!(
-                                "{} {} ({}/{} executable):\n{}",
-                                p.problem,
-                                if p.success { "SOLVED" } else { "failed" },
-                                p.executable,
-                                p.steps,
-                                p.plan
-                            );
-                        }
-                    },
-                )?;
-                let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
+            let rows = train::score::score_bundle(&dir, &split, limit, opts, record, &mut |p| {
+                if verbose {
+                    eprintln!(
+                        "{} {} ({}/{} executable):\n{}",
+                        p.problem,
+                        if p.success { "SOLVED" } else { "failed" },
+                        p.executable,
+                        p.steps,
+                        p.plan
+                    );
+                }
+            })?;
+            for r in rows {
+                let s = &r.score;
                 println!(
-                    "| {tag} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                    "| {} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                    r.tag,
                     s.problems.len(),
                     s.unsolvable.len(),
                     s.csr(),
                     s.cgc(),
                     s.exe()
                 );
-                let mode = if no_memory { ".base" } else { "" };
-                metrics.push((format!("{tag}{mode}.csr"), s.csr()));
-                metrics.push((format!("{tag}{mode}.cgc"), s.cgc()));
-                metrics.push((format!("{tag}{mode}.exe"), s.exe()));
-                metrics.push((format!("{tag}{mode}.problems"), s.problems.len() as f64));
-            }
-            if record {
-                let mut m = b.manifest.clone();
-                m.metrics.extend(metrics);
-                m.write(&dir)?;
             }
         }
         Command::Plan {
@@ -331,7 +310,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 max_actions,
                 ..runtime::RuntimeOptions::default()
             };
+            let opened = std::time::Instant::now();
             let mut rt = runtime::Runtime::open(&bundle, opts)?;
+            eprintln!(
+                "; {} opened, domain knowledge prefilled, in {:.2} s",
+                bundle.display(),
+                opened.elapsed().as_secs_f64()
+            );
             let out = rt.plan(0, &d, &p)?;
             println!("{out}");
             if feedback {

@@ -45,6 +45,14 @@ pub enum TrainError {
     Bundle(#[from] bundle::BundleError),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Runtime(Box<crate::runtime::RuntimeError>),
+}
+
+impl From<crate::runtime::RuntimeError> for TrainError {
+    fn from(e: crate::runtime::RuntimeError) -> Self {
+        TrainError::Runtime(Box::new(e))
+    }
 }
 
 /// The memory sizes of a training config (D comes from the base model).

@@ -4,15 +4,13 @@
 //! that execute: a plan runs until its first unreadable, unknown or inapplicable action,
 //! and every action from there on counts as not executable).
 
-use crate::memory::{MemoryHook, MemoryWeights};
-use crate::model::generate::{Stop, generate};
-use crate::model::kv_cache::KvCache;
-use crate::model::llama::Model;
-use crate::model::tokenizer::Tokenizer;
-use crate::pddl::{GroundTask, Problem, Step};
-use crate::prompt::{self, View};
+use std::path::Path;
 
-use super::{TrainError, label, prepare_domain, problem_files};
+use crate::bundle::Manifest;
+use crate::pddl::{Domain, GroundTask, Problem};
+use crate::runtime::{PlanOutcome, Runtime, RuntimeOptions, check_plan};
+
+use super::{TrainConfig, TrainError, label, problem_files};
 
 /// One problem's outcome.
 #[derive(Debug, Clone)]
@@ -59,22 +57,31 @@ impl SplitScore {
     }
 }
 
-/// Runs `text` (compact plan lines) on `task`.
-pub fn judge(task: &GroundTask, text: &str) -> (bool, usize, usize, usize) {
-    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
-    let mut steps = Vec::new();
-    for (i, l) in lines.iter().enumerate() {
-        let Some(mut s) = Step::parse(l) else { break };
-        s.line = i + 1;
-        steps.push(s);
+impl ProblemScore {
+    /// The score of a plan the runtime made for `problem`.
+    pub fn from_outcome(problem: String, out: &PlanOutcome) -> Self {
+        let v = &out.validation;
+        Self {
+            problem,
+            success: out.success(),
+            goals_met: v.goals_met(),
+            goals: v.goals.len(),
+            steps: out.actions.len(),
+            executable: v.applied,
+            plan: out.text.clone(),
+        }
     }
-    // The validator stops at the first unknown, mistyped or inapplicable step.
-    let v = task.validate(&steps, "plan");
-    let ok = v.valid() && steps.len() == lines.len();
-    (ok, v.goals_met(), v.applied, lines.len())
 }
 
-/// Which problems to score and how long a plan may be.
+/// Runs `text` (compact plan lines) on `task`: (success, goals met, actions executed,
+/// actions).
+pub fn judge(task: &GroundTask, text: &str) -> (bool, usize, usize, usize) {
+    let (actions, v) = check_plan(task, text);
+    let ok = v.valid() && v.steps == actions.len();
+    (ok, v.goals_met(), v.applied, actions.len())
+}
+
+/// Which problems to score.
 #[derive(Debug, Clone, Copy)]
 pub struct Split<'a> {
     /// The domain file, relative to the asset folder.
@@ -83,98 +90,93 @@ pub struct Split<'a> {
     pub folder: &'a str,
     /// At most this many (solvable) problems, in name order.
     pub limit: Option<usize>,
-    pub max_tokens: usize,
 }
 
-/// Greedy plans for every solvable problem of the split, with the memory of `weights` or
-/// the base model alone; `on_problem` sees each result as it comes.
+/// Plans for every solvable problem of the split from `rt` (the task id is the problem's
+/// index in the folder); `on_problem` sees each result as it comes.
 pub fn score_split(
-    model: &Model,
-    tok: &Tokenizer,
-    weights: Option<&MemoryWeights>,
+    rt: &mut Runtime,
     split: Split<'_>,
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<SplitScore, TrainError> {
-    let Split {
-        domain: domain_file,
-        folder,
-        limit,
-        max_tokens,
-    } = split;
     let data = |e: &dyn std::fmt::Display| TrainError::Data(e.to_string());
-    let pd = prepare_domain(model, tok, domain_file)?;
+    let domain =
+        Domain::from_file(&crate::assets::dir().join(split.domain)).map_err(|e| data(&e))?;
     let mut out = SplitScore::default();
-    let mut scratch = model.scratch(64, 1);
-    let mut hook = weights.map(|w| MemoryHook::new(w, 1, 2048));
-    let stop = Stop {
-        max_tokens,
-        tokens: tok.control_tokens().to_vec(),
-    };
-    for file in problem_files(folder, &[])? {
-        if limit.is_some_and(|l| out.problems.len() >= l) {
+    for (id, file) in problem_files(split.folder, &[])?.into_iter().enumerate() {
+        if split.limit.is_some_and(|l| out.problems.len() >= l) {
             break;
         }
         let name = file
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_default();
-        let p = Problem::from_file(&file, &pd.domain).map_err(|e| data(&e))?;
-        let task = GroundTask::new(&pd.domain, &p).map_err(|e| data(&e))?;
+        let p = Problem::from_file(&file, &domain).map_err(|e| data(&e))?;
+        let task = GroundTask::new(&domain, &p).map_err(|e| data(&e))?;
         if label::shortest_plan(&task, 1_000_000).is_none() {
             out.unsolvable.push(name);
             continue;
         }
-        let task_tokens = tok
-            .encode(&prompt::task_part(&pd.domain, &p, &View::default()))
-            .map_err(|e| data(&e))?;
-        let from = pd.prefix_tokens.len();
-        let plan_start = from + task_tokens.len() - 1;
-        let mut cache = KvCache::with_prefix(
-            model.config(),
-            pd.prefix.clone(),
-            task_tokens.len() + max_tokens + 1,
-        );
-        let out_gen = match hook.as_mut() {
-            Some(h) => {
-                h.begin(from, plan_start)?;
-                let g = generate(
-                    model,
-                    &mut scratch,
-                    &mut cache,
-                    &task_tokens,
-                    &stop,
-                    h,
-                    &mut |_, _| {},
-                );
-                h.check()?;
-                g
-            }
-            None => generate(
-                model,
-                &mut scratch,
-                &mut cache,
-                &task_tokens,
-                &stop,
-                &mut (),
-                &mut |_, _| {},
-            ),
-        }
-        .map_err(|e| data(&e))?;
-        let text = tok.decode(&out_gen.tokens).map_err(|e| data(&e))?;
-        let (success, goals_met, executable, steps) = judge(&task, &text);
-        let s = ProblemScore {
-            problem: name,
-            success,
-            goals_met,
-            goals: task.goal.len(),
-            steps,
-            executable,
-            plan: text,
-        };
+        let plan = rt.plan(id as u64, &domain, &p)?;
+        let s = ProblemScore::from_outcome(name, &plan);
         on_problem(&s);
         out.problems.push(s);
     }
     Ok(out)
+}
+
+/// One split's row of `nesypr score`.
+#[derive(Debug, Clone)]
+pub struct SplitRow {
+    /// The problem folder's last component (e.g. `minecraft_test`).
+    pub tag: String,
+    pub score: SplitScore,
+}
+
+/// `nesypr score`: greedy plans (the paper's "w/o CP": no banks) from the bundle in
+/// `dir` on the `split` (`test` or `train`) folder of every domain of its training config,
+/// planned by the runtime with `opts`; with `record`, the figures go into the manifest.
+pub fn score_bundle(
+    dir: &Path,
+    split: &str,
+    limit: Option<usize>,
+    opts: RuntimeOptions,
+    record: bool,
+    on_problem: &mut dyn FnMut(&ProblemScore),
+) -> Result<Vec<SplitRow>, TrainError> {
+    let manifest = Manifest::read(dir)?;
+    let cfg: TrainConfig = toml::from_str(&manifest.training.config)
+        .map_err(|e| TrainError::Data(format!("{}: the training config: {e}", dir.display())))?;
+    let suffix = if opts.without_memory { ".base" } else { "" };
+    let mut rt = Runtime::open(dir, opts)?;
+    let mut rows = Vec::new();
+    for d in &cfg.domains {
+        let folder = if split == "train" { &d.train } else { &d.test };
+        let score = score_split(
+            &mut rt,
+            Split {
+                domain: &d.domain,
+                folder,
+                limit,
+            },
+            on_problem,
+        )?;
+        let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
+        rows.push(SplitRow { tag, score });
+    }
+    if record {
+        let mut m = manifest;
+        for r in &rows {
+            let (t, s) = (&r.tag, &r.score);
+            m.metrics.insert(format!("{t}{suffix}.csr"), s.csr());
+            m.metrics.insert(format!("{t}{suffix}.cgc"), s.cgc());
+            m.metrics.insert(format!("{t}{suffix}.exe"), s.exe());
+            m.metrics
+                .insert(format!("{t}{suffix}.problems"), s.problems.len() as f64);
+        }
+        m.write(dir)?;
+    }
+    Ok(rows)
 }
 
 #[cfg(test)]
