@@ -50,7 +50,11 @@ fn plan_feedback_and_a_reopened_bank_file() {
     assert!(out.tokens_in > 400, "prefix + task: {}", out.tokens_in);
     let l = out.latency;
     assert!(l.prefill > l.reconstruct && !l.decode.is_zero(), "{l:?}");
-    assert_eq!(l.total(), l.ground + l.prefill + l.reconstruct + l.decode);
+    assert!(!l.memory.is_zero());
+    assert_eq!(
+        l.total(),
+        l.ground + l.prefill + l.memory + l.reconstruct + l.decode
+    );
     // Applicable decoding: every complete line executed (a last line may be cut by the
     // token budget).
     assert!(out.validation.steps > 0, "{out}");

@@ -145,9 +145,10 @@ impl Default for RuntimeOptions {
 pub struct Latency {
     /// Grounding, the constraint automaton, the prompt's text and tokens.
     pub ground: Duration,
-    /// The task's prompt rows through the model, the working memory's write, and the
-    /// plan marker's row of each branch.
+    /// The task's prompt rows through the model, and the plan marker's row of each branch.
     pub prefill: Duration,
+    /// The working memory's write from the prompt rows and its quantization (Eq. 3-6).
+    pub memory: Duration,
     /// R+ and R- from the banks (Eq. 10), handed to the branches.
     pub reconstruct: Duration,
     /// The plan's tokens.
@@ -156,7 +157,7 @@ pub struct Latency {
 
 impl Latency {
     pub fn total(&self) -> Duration {
-        self.ground + self.prefill + self.reconstruct + self.decode
+        self.ground + self.prefill + self.memory + self.reconstruct + self.decode
     }
 }
 
@@ -212,10 +213,11 @@ impl std::fmt::Display for PlanOutcome {
         )?;
         write!(
             f,
-            "; latency: ground {:.1} ms, prefill {:.1} ms, bank reconstruction {:.3} ms, \
-             decode {:.1} ms, total {:.1} ms",
+            "; latency: ground {:.1} ms, prefill {:.1} ms, memory write {:.1} ms, bank \
+             reconstruction {:.3} ms, decode {:.1} ms, total {:.1} ms",
             ms(l.ground),
             ms(l.prefill),
+            ms(l.memory),
             ms(l.reconstruct),
             ms(l.decode),
             ms(l.total())
@@ -499,6 +501,7 @@ impl Runtime {
             body,
             hook,
         )?;
+        let t_body = Instant::now();
         if let Some(h) = self.hook.as_mut() {
             h.write()?;
         }
@@ -585,7 +588,8 @@ impl Runtime {
             validation,
             latency: Latency {
                 ground: t1 - t0,
-                prefill: (t2 - t1) + (t4 - t3),
+                prefill: (t_body - t1) + (t4 - t3),
+                memory: t2 - t_body,
                 reconstruct: t3 - t2,
                 decode: t5 - t4,
             },
