@@ -206,8 +206,8 @@ fn a_disallowed_token_is_an_error_not_a_panic() {
     assert!(c.advance(end).is_err());
 }
 
-/// Makes the second branch differ from the first (a stand-in for R- until the memory
-/// module reads R per sequence): halves its hidden states after the first block.
+/// Makes the second branch differ from the first without a memory module (tests/runtime.rs
+/// runs the real R+ / R- branches): halves its hidden states after the first block.
 struct Weaken;
 impl BlockHook for Weaken {
     fn after_block(&mut self, layer: usize, rows: &[RowInfo], hidden: &mut [f32]) {
@@ -305,6 +305,30 @@ fn the_decoding_loop_on_the_model() {
             assert!(v.failure.is_none(), "{text}");
         }
     }
+
+    // Closed loop: the first action only, then the loop stops.
+    let ends_line: Box<[bool]> = (0..tok.vocab_size() as u32)
+        .map(|t| tok.decode(&[t]).unwrap().contains('\n'))
+        .collect();
+    let stop = Stop {
+        max_tokens: 40,
+        tokens: tok.control_tokens().to_vec(),
+    };
+    let mut scratch = m.scratch(64, 1);
+    let mut dec = Decoder::new(Rule::Greedy, tok.vocab_size(), stop.max_tokens);
+    dec.stop_after_actions(ends_line, 1);
+    let mut caches = share_prompt(&m, &mut scratch, &prompt, 1, 64, &mut ()).unwrap();
+    let mut refs: Vec<_> = caches.iter_mut().collect();
+    let mut c = Constraint::new(&a, &t, Mode::Grammar);
+    let d = dec
+        .run(&m, &mut scratch, &mut refs, &mut (), Some(&mut c), &stop)
+        .unwrap();
+    let text = tok.decode(&d.tokens).unwrap();
+    assert_eq!(d.stop, End::Actions, "{text:?}");
+    assert!(
+        text.ends_with('\n') && text.matches('\n').count() == 1,
+        "{text:?}"
+    );
 
     // Contrastive with two different branches under the applicable constraint.
     let mut c = Constraint::new(&a, &t, Mode::Applicable);

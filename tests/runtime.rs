@@ -103,7 +103,11 @@ fn plan_feedback_and_a_reopened_bank_file() {
         args: vec![Term::Const("nowhere".into())],
     }));
     let e = rt.plan(9, &d, &stray).unwrap_err();
-    assert!(e.to_string().contains("nowhere"), "{e}");
+    assert!(matches!(e, RuntimeError::Task { .. }), "{e}");
+    assert!(
+        e.to_string().contains("nowhere") && e.to_string().contains(":objects"),
+        "{e}"
+    );
     let mut big = p0.clone();
     let fact = big.init[0].clone();
     big.init.extend(std::iter::repeat_n(fact, 400));

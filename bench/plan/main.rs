@@ -38,6 +38,23 @@ fn problem(d: &Domain, rel: &str) -> Result<Problem> {
     Problem::from_file(&path, d).with_context(|| path.display().to_string())
 }
 
+/// One problem's (greedy, contrastive) figures: per-plan total ms, decode ms per token.
+#[derive(Clone, Copy)]
+struct Pair {
+    plan: (f64, f64),
+    token: (f64, f64),
+}
+
+impl Pair {
+    fn of(g: &PlanOutcome, c: &PlanOutcome) -> Self {
+        let per_token = |o: &PlanOutcome| ms(o.latency.decode) / o.tokens_out.max(1) as f64;
+        Self {
+            plan: (ms(g.latency.total()), ms(c.latency.total())),
+            token: (per_token(g), per_token(c)),
+        }
+    }
+}
+
 fn row(label: &str, name: &str, o: &PlanOutcome) -> String {
     let l = &o.latency;
     format!(
@@ -103,8 +120,7 @@ fn main() -> Result<()> {
          memory write ms | reconstruction ms | decode ms | decode ms/token | total ms |"
     );
     println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
-    let (mut g_total, mut c_total, mut g_tok, mut c_tok) = (vec![], vec![], vec![], vec![]);
-    let (mut g2, mut c2) = (vec![], vec![]);
+    let (mut all, mut two) = (vec![], vec![]);
     for i in 0..problems {
         let p = problem(&d, &format!("minecraft_test/test_problem{i}.pddl"))?;
         let name = format!("test_problem{i}");
@@ -113,33 +129,28 @@ fn main() -> Result<()> {
         let c = cp.plan(id, &d, &p)?;
         println!("{}", row("greedy (without-cp)", &name, &g));
         println!("{}", row("contrastive (full)", &name, &c));
-        g_total.push(ms(g.latency.total()));
-        c_total.push(ms(c.latency.total()));
-        g_tok.push(ms(g.latency.decode) / g.tokens_out.max(1) as f64);
-        c_tok.push(ms(c.latency.decode) / c.tokens_out.max(1) as f64);
+        let pair = Pair::of(&g, &c);
         if c.branches == 2 {
-            g2.push(ms(g.latency.total()));
-            c2.push(ms(c.latency.total()));
+            two.push(pair);
         }
+        all.push(pair);
     }
-    let (gt, ct) = (median(g_total), median(c_total));
-    let (gd, cd) = (median(g_tok), median(c_tok));
     println!();
-    println!("| summary over {problems} problems | greedy | contrastive | ratio |");
-    println!("| --- | --- | --- | --- |");
-    println!(
-        "| median per-plan latency, ms | {gt:.0} | {ct:.0} | {:.2}× |",
-        ct / gt
-    );
-    println!(
-        "| median decode ms per plan token | {gd:.1} | {cd:.1} | {:.2}× |",
-        cd / gd
-    );
-    let n2 = c2.len();
-    let (g2, c2) = (median(g2), median(c2));
-    println!(
-        "| median per-plan latency where two branches ran ({n2} problems), ms | {g2:.0} | {c2:.0} | {:.2}× |",
-        c2 / g2
-    );
+    println!("| summary (medians) | problems | greedy | contrastive | ratio |");
+    println!("| --- | --- | --- | --- | --- |");
+    for (label, set) in [("all problems", &all), ("where two branches ran", &two)] {
+        let n = set.len();
+        let col = |f: fn(&Pair) -> f64| median(set.iter().map(f).collect());
+        let (gt, ct) = (col(|p| p.plan.0), col(|p| p.plan.1));
+        let (gd, cd) = (col(|p| p.token.0), col(|p| p.token.1));
+        println!(
+            "| per-plan latency, ms, {label} | {n} | {gt:.0} | {ct:.0} | {:.2}× |",
+            ct / gt
+        );
+        println!(
+            "| decode ms per plan token, {label} | {n} | {gd:.1} | {cd:.1} | {:.2}× |",
+            cd / gd
+        );
+    }
     Ok(())
 }

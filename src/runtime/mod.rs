@@ -58,8 +58,15 @@ pub enum RuntimeError {
     Decode(#[from] DecodeError),
     #[error(transparent)]
     Constraint(#[from] ConstraintError),
-    #[error(transparent)]
-    Ground(#[from] GroundError),
+    #[error(
+        "task {problem}: {source}; every object a fact or the goal names must be declared \
+         in the problem's :objects (or be a constant of the domain)"
+    )]
+    Task {
+        problem: String,
+        #[source]
+        source: GroundError,
+    },
     #[error("{bundle}: {source}")]
     Domains {
         bundle: PathBuf,
@@ -463,7 +470,10 @@ impl Runtime {
                     .collect::<Vec<_>>()
                     .join(", "),
             })?;
-        let task = GroundTask::new(domain, problem)?;
+        let task = GroundTask::new(domain, problem).map_err(|source| RuntimeError::Task {
+            problem: problem.name.clone(),
+            source,
+        })?;
         let mode = self.opts.constrain;
         let automaton = match mode {
             Mode::None => None,
@@ -609,6 +619,13 @@ impl Runtime {
         task_id: TaskId,
         success: bool,
     ) -> Result<FeedbackReport, RuntimeError> {
+        if self.hook.is_none() {
+            return Err(RuntimeError::Options(
+                "feedback needs the bundle's memory (R+ and R-); this runtime was opened \
+                 without_memory"
+                    .into(),
+            ));
+        }
         let rec = self
             .pending
             .take(task_id)
@@ -622,5 +639,46 @@ impl Runtime {
             Outcome::Failure
         };
         Ok(self.banks.feedback(outcome, rec)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_runtime_can_move_to_another_thread() {
+        // The daemon owns the runtime on its own thread.
+        fn send<T: Send>() {}
+        send::<Runtime>();
+    }
+
+    #[test]
+    fn plans_are_read_up_to_their_first_unreadable_line() {
+        let d = Domain::parse(
+            "(define (domain d) (:predicates (at ?x) (link ?x ?y))
+              (:action go :parameters (?x ?y) :precondition (and (at ?x) (link ?x ?y))
+                :effect (and (at ?y) (not (at ?x)))))",
+            "d",
+        )
+        .unwrap();
+        let p = Problem::parse(
+            "(define (problem p) (:domain d) (:objects a b c)
+              (:init (at a) (link a b) (link b c)) (:goal (and (at c))))",
+            "p",
+            &d,
+        )
+        .unwrap();
+        let t = GroundTask::new(&d, &p).unwrap();
+        let (actions, v) = check_plan(&t, "go a b\n\n  go b c  \n");
+        assert_eq!(actions, ["go a b", "go b c"]);
+        assert!(v.valid() && v.steps == 2);
+        // A line that is no action ends the run there; an unknown action fails there.
+        let (actions, v) = check_plan(&t, "go a b\ngo(b\ngo b c");
+        assert_eq!(actions.len(), 3);
+        assert_eq!((v.steps, v.applied, v.goal_reached), (1, 1, false));
+        let (_, v) = check_plan(&t, "go a b\nwhat now\ngo b c");
+        assert_eq!((v.steps, v.applied), (3, 1));
+        assert!(v.failure.is_some());
     }
 }
