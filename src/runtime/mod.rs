@@ -59,8 +59,8 @@ pub enum RuntimeError {
     #[error(transparent)]
     Constraint(#[from] ConstraintError),
     #[error(
-        "task {problem}: {source}; every object a fact or the goal names must be declared \
-         in the problem's :objects (or be a constant of the domain)"
+        "task {problem}: every object a fact or the goal names must be declared in the \
+         problem's :objects or be a constant of the domain: {source}"
     )]
     Task {
         problem: String,
