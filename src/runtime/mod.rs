@@ -58,8 +58,15 @@ pub enum RuntimeError {
     Decode(#[from] DecodeError),
     #[error(transparent)]
     Constraint(#[from] ConstraintError),
-    #[error(transparent)]
-    Ground(#[from] GroundError),
+    #[error(
+        "task {problem}: every object a fact or the goal names must be declared in the \
+         problem's :objects or be a constant of the domain: {source}"
+    )]
+    Task {
+        problem: String,
+        #[source]
+        source: GroundError,
+    },
     #[error("{bundle}: {source}")]
     Domains {
         bundle: PathBuf,
@@ -145,9 +152,10 @@ impl Default for RuntimeOptions {
 pub struct Latency {
     /// Grounding, the constraint automaton, the prompt's text and tokens.
     pub ground: Duration,
-    /// The task's prompt rows through the model, the working memory's write, and the
-    /// plan marker's row of each branch.
+    /// The task's prompt rows through the model, and the plan marker's row of each branch.
     pub prefill: Duration,
+    /// The working memory's write from the prompt rows and its quantization (Eq. 3-6).
+    pub memory: Duration,
     /// R+ and R- from the banks (Eq. 10), handed to the branches.
     pub reconstruct: Duration,
     /// The plan's tokens.
@@ -156,7 +164,7 @@ pub struct Latency {
 
 impl Latency {
     pub fn total(&self) -> Duration {
-        self.ground + self.prefill + self.reconstruct + self.decode
+        self.ground + self.prefill + self.memory + self.reconstruct + self.decode
     }
 }
 
@@ -212,10 +220,11 @@ impl std::fmt::Display for PlanOutcome {
         )?;
         write!(
             f,
-            "; latency: ground {:.1} ms, prefill {:.1} ms, bank reconstruction {:.3} ms, \
-             decode {:.1} ms, total {:.1} ms",
+            "; latency: ground {:.1} ms, prefill {:.1} ms, memory write {:.1} ms, bank \
+             reconstruction {:.3} ms, decode {:.1} ms, total {:.1} ms",
             ms(l.ground),
             ms(l.prefill),
+            ms(l.memory),
             ms(l.reconstruct),
             ms(l.decode),
             ms(l.total())
@@ -461,7 +470,10 @@ impl Runtime {
                     .collect::<Vec<_>>()
                     .join(", "),
             })?;
-        let task = GroundTask::new(domain, problem)?;
+        let task = GroundTask::new(domain, problem).map_err(|source| RuntimeError::Task {
+            problem: problem.name.clone(),
+            source,
+        })?;
         let mode = self.opts.constrain;
         let automaton = match mode {
             Mode::None => None,
@@ -499,6 +511,7 @@ impl Runtime {
             body,
             hook,
         )?;
+        let t_body = Instant::now();
         if let Some(h) = self.hook.as_mut() {
             h.write()?;
         }
@@ -585,7 +598,8 @@ impl Runtime {
             validation,
             latency: Latency {
                 ground: t1 - t0,
-                prefill: (t2 - t1) + (t4 - t3),
+                prefill: (t_body - t1) + (t4 - t3),
+                memory: t2 - t_body,
                 reconstruct: t3 - t2,
                 decode: t5 - t4,
             },
@@ -605,6 +619,13 @@ impl Runtime {
         task_id: TaskId,
         success: bool,
     ) -> Result<FeedbackReport, RuntimeError> {
+        if self.hook.is_none() {
+            return Err(RuntimeError::Options(
+                "feedback needs the bundle's memory (R+ and R-); this runtime was opened \
+                 without_memory"
+                    .into(),
+            ));
+        }
         let rec = self
             .pending
             .take(task_id)
@@ -618,5 +639,46 @@ impl Runtime {
             Outcome::Failure
         };
         Ok(self.banks.feedback(outcome, rec)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_runtime_can_move_to_another_thread() {
+        // The daemon owns the runtime on its own thread.
+        fn send<T: Send>() {}
+        send::<Runtime>();
+    }
+
+    #[test]
+    fn plans_are_read_up_to_their_first_unreadable_line() {
+        let d = Domain::parse(
+            "(define (domain d) (:predicates (at ?x) (link ?x ?y))
+              (:action go :parameters (?x ?y) :precondition (and (at ?x) (link ?x ?y))
+                :effect (and (at ?y) (not (at ?x)))))",
+            "d",
+        )
+        .unwrap();
+        let p = Problem::parse(
+            "(define (problem p) (:domain d) (:objects a b c)
+              (:init (at a) (link a b) (link b c)) (:goal (and (at c))))",
+            "p",
+            &d,
+        )
+        .unwrap();
+        let t = GroundTask::new(&d, &p).unwrap();
+        let (actions, v) = check_plan(&t, "go a b\n\n  go b c  \n");
+        assert_eq!(actions, ["go a b", "go b c"]);
+        assert!(v.valid() && v.steps == 2);
+        // A line that is no action ends the run there; an unknown action fails there.
+        let (actions, v) = check_plan(&t, "go a b\ngo(b\ngo b c");
+        assert_eq!(actions.len(), 3);
+        assert_eq!((v.steps, v.applied, v.goal_reached), (1, 1, false));
+        let (_, v) = check_plan(&t, "go a b\nwhat now\ngo b c");
+        assert_eq!((v.steps, v.applied), (3, 1));
+        assert!(v.failure.is_some());
     }
 }
