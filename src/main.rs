@@ -63,7 +63,8 @@ enum Command {
         /// The bundle folder.
         #[arg(long)]
         bundle: PathBuf,
-        /// `test` or `train`: the folder named in the training config.
+        /// `test`, `train` or a named split of the training config (VirtualHome's `seen`,
+        /// `unseen`).
         #[arg(long, default_value = "test")]
         split: String,
         /// Score the base model alone, without the bundle's memory.
@@ -229,7 +230,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
             for d in &cfg.domains {
-                let folder = if split == "train" { &d.train } else { &d.test };
+                let (folder, problems, tag) = d.split(&split)?;
                 let w = (!no_memory).then_some(&b.weights);
                 let s = train::score::score_split(
                     &lm,
@@ -238,6 +239,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     train::score::Split {
                         domain: &d.domain,
                         folder,
+                        problems,
                         limit,
                         max_tokens,
                     },
@@ -254,7 +256,6 @@ fn run(cli: Cli) -> Result<ExitCode> {
                         }
                     },
                 )?;
-                let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
                 println!(
                     "| {tag} | {} | {} | {:.1} | {:.1} | {:.1} |",
                     s.problems.len(),

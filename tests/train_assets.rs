@@ -20,10 +20,12 @@ fn minecraft_train_split_is_labelled_and_prompted() {
     for f in &files {
         let p = Problem::from_file(f, &d).unwrap();
         let task = GroundTask::new(&d, &p).unwrap();
-        let Some(plan) = label::shortest_plan(&task, 200_000) else {
+        let Some(label) = label::label(&task, 200_000) else {
             unsolved.push(f.file_name().unwrap().to_string_lossy().to_string());
             continue;
         };
+        assert!(label.optimal, "{}", f.display());
+        let plan = label.ops;
         for view in [View::default(), prompt::random_view(&d, &p, &mut rng)] {
             let text = prompt::plan_part(&task, &plan, &view);
             let task_text = prompt::task_part(&d, &p, &view);

@@ -1,7 +1,7 @@
 //! A model bundle: what `nesypr train` produces and the runtime loads. A folder with
 //! `manifest.toml` (the base GGUF and its sha256, the architecture, the memory layers and
 //! sizes, the prompt-format version, the training data and settings, the metrics
-//! measured) and `memory.safetensors` (the memory modules and the procedure-book, f32,
+//! measured) and `memory.safetensors` (the memory modules and the procedure-book, f16,
 //! memory-mapped at load). Its fingerprint, a sha256 over the base model's hash, the
 //! prompt format and the memory file, is what procedure banks are tied to.
 
@@ -16,8 +16,8 @@ use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
 
 pub const MANIFEST: &str = "manifest.toml";
 pub const MEMORY: &str = "memory.safetensors";
-/// Version of the bundle layout.
-pub const BUNDLE_FORMAT: u32 = 1;
+/// Version of the bundle layout (2: memory weights stored as f16).
+pub const BUNDLE_FORMAT: u32 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BundleError {
@@ -40,6 +40,15 @@ pub enum BundleError {
     },
     #[error("{path}: bundle format {found}, this build reads {BUNDLE_FORMAT}")]
     Format { path: PathBuf, found: u32 },
+    #[error(
+        "{path}: trained with prompt format {found}, this build writes prompts in format \
+         {expected}; retrain the bundle (`nesypr train`)"
+    )]
+    PromptFormat {
+        path: PathBuf,
+        found: u32,
+        expected: u32,
+    },
     #[error(transparent)]
     Memory(#[from] MemoryError),
 }
@@ -64,7 +73,14 @@ pub struct Training {
     pub problems: BTreeMap<String, Vec<String>>,
     /// Train problems without a plan (left out).
     pub unsolved: Vec<String>,
+    /// Of the problems used, how many the teacher labelled with an optimal plan (the rest
+    /// with the satisficing search's).
+    #[serde(default)]
+    pub optimal_labels: usize,
     pub examples: usize,
+    /// Tokens over all examples (prefix, task and plan).
+    #[serde(default)]
+    pub tokens: usize,
     pub steps: usize,
     pub seed: u64,
     pub wall_s: f64,
@@ -162,6 +178,13 @@ impl Manifest {
             return Err(BundleError::Format {
                 path,
                 found: m.format,
+            });
+        }
+        if m.prompt_format != crate::prompt::FORMAT_VERSION {
+            return Err(BundleError::PromptFormat {
+                path,
+                found: m.prompt_format,
+                expected: crate::prompt::FORMAT_VERSION,
             });
         }
         Ok(m)

@@ -13,7 +13,7 @@ use super::{MemoryConfig, MemoryError, NORM_EPS, NamedTensors, vq};
 use crate::model::llama::{Config, RopeStyle};
 
 /// What the backbone computes once per example (without memory), and the targets.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Features {
     /// Position of the plan marker: W prompt positions come before it.
     pub plan_start: usize,
@@ -222,9 +222,9 @@ impl FrozenTop {
         let (h, kvh, hd) = (c.heads, c.kv_heads, c.head_dim);
         let xn = rms_norm(x, &blk.attn_norm, c.rms_eps)?;
         let (mut q, mut k, mut v) = (
-            xn.matmul(&blk.wq)?,
-            xn.matmul(&blk.wk)?,
-            xn.matmul(&blk.wv)?,
+            frozen(&xn, &blk.wq)?,
+            frozen(&xn, &blk.wk)?,
+            frozen(&xn, &blk.wv)?,
         );
         if let Some([bq, bk, bv]) = &blk.bias {
             q = q.broadcast_add(bq)?;
@@ -258,17 +258,20 @@ impl FrozenTop {
             .transpose(0, 1)?
             .contiguous()?
             .reshape((p, h * hd))?;
-        let x = (x + o.matmul(&blk.wo)?)?;
+        let x = (x + frozen(&o, &blk.wo)?)?;
         let xn = rms_norm(&x, &blk.ffn_norm, c.rms_eps)?;
-        let g = xn.matmul(&blk.w_gate)?;
-        let u = xn.matmul(&blk.w_up)?;
+        let g = frozen(&xn, &blk.w_gate)?;
+        let u = frozen(&xn, &blk.w_up)?;
         let a = (g.clone() * sigmoid(&g)?)?.mul(&u)?;
-        Ok((x + a.matmul(&blk.w_down)?)?)
+        Ok((x + frozen(&a, &blk.w_down)?)?)
     }
 
     /// Logits of the plan rows (P × vocab).
     fn head(&self, x: &Tensor) -> Result<Tensor, MemoryError> {
-        Ok(rms_norm(x, &self.out_norm, self.cfg.rms_eps)?.matmul(&self.output)?)
+        frozen(
+            &rms_norm(x, &self.out_norm, self.cfg.rms_eps)?,
+            &self.output,
+        )
     }
 }
 
@@ -391,9 +394,9 @@ pub fn forward(
         let slots = mem.v(i, "slots");
         let qw = norm(slots)?.matmul(mem.v(i, "w_qw"))?;
         let kw = hn.matmul(mem.v(i, "w_kw"))?;
-        let vw = hn.matmul(mem.v(i, "w_vw"))?;
         let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
-        let u = att.matmul(&vw)?;
+        // (att · n(H)) · W_vw: S × T × D + S × D × D products instead of T × D × D.
+        let u = att.matmul(&hn)?.matmul(mem.v(i, "w_vw"))?;
         let g = sigmoid(
             &u.matmul(mem.v(i, "w_up"))?
                 .broadcast_add(mem.v(i, "b_up"))?,
@@ -439,6 +442,65 @@ pub fn forward(
         },
         logits,
     ))
+}
+
+/// `x · w` for a frozen base weight `w` (in × out). candle's own matmul backward also
+/// computes the gradient of `w` (in × out per product: for the output head that is
+/// D × vocab, most of a step's time); here only `x` gets one.
+fn frozen(x: &Tensor, w: &Tensor) -> Result<Tensor, MemoryError> {
+    Ok(x.contiguous()?.apply_op1(FrozenMatmul(w.clone()))?)
+}
+
+/// The custom op of [`frozen`]: holds the weight, differentiates only its argument.
+struct FrozenMatmul(Tensor);
+
+impl candle_core::CustomOp1 for FrozenMatmul {
+    fn name(&self) -> &'static str {
+        "frozen-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        let Some((a, b)) = layout.contiguous_offsets() else {
+            return Err(candle_core::Error::Msg(
+                "frozen-matmul: input not contiguous".into(),
+            ));
+        };
+        let shape = layout.shape();
+        let dev = &Device::Cpu;
+        let x = match storage {
+            CpuStorage::F32(v) => Tensor::from_slice(&v[a..b], shape, dev)?,
+            CpuStorage::F64(v) => Tensor::from_slice(&v[a..b], shape, dev)?,
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "frozen-matmul: f32 or f64 only".into(),
+                ));
+            }
+        };
+        let y = x.matmul(&self.0)?;
+        let out = y.shape().clone();
+        let flat = y.flatten_all()?;
+        Ok((
+            match storage {
+                CpuStorage::F64(_) => CpuStorage::F64(flat.to_vec1()?),
+                _ => CpuStorage::F32(flat.to_vec1()?),
+            },
+            out,
+        ))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.matmul(&self.0.t()?)?))
+    }
 }
 
 fn norm(x: &Tensor) -> Result<Tensor, MemoryError> {

@@ -4,7 +4,7 @@
 //! All buffers are sized at construction: no allocation per token.
 
 use super::weights::{Layer, MemoryWeights};
-use super::{MemoryError, matmul, norm_rows, sigmoid, softmax, vq};
+use super::{MemoryError, matmul, matmul_f16, norm_rows, sigmoid, softmax, vq};
 use crate::model::llama::{BlockHook, RowInfo};
 
 /// One sequence's memory: its prompt rows and, once written, M, R and the read keys.
@@ -27,9 +27,13 @@ struct Seq {
 
 /// Scratch of the write (sized for the longest prompt) and of the read of one row.
 struct Work {
+    /// The slots E widened to f32 (S × D), and one widened weight row (D).
+    slots: Vec<f32>,
+    row: Vec<f32>,
     hn: Vec<f32>,
     kw: Vec<f32>,
-    vw: Vec<f32>,
+    /// att · n(H), S × D.
+    ah: Vec<f32>,
     qw: Vec<f32>,
     att: Vec<f32>,
     u: Vec<f32>,
@@ -44,6 +48,8 @@ struct Work {
 /// The memory module as a [`BlockHook`] over up to `max_seqs` sequences.
 pub struct MemoryHook<'w> {
     w: &'w MemoryWeights,
+    /// The procedure-book widened to f32 (K × d), for the nearest-unit search.
+    book: Vec<f32>,
     max_prompt: usize,
     seqs: Vec<Seq>,
     work: Work,
@@ -69,12 +75,15 @@ impl<'w> MemoryHook<'w> {
         };
         Self {
             w,
+            book: w.book().iter().map(|v| v.to_f32()).collect(),
             max_prompt,
             seqs: (0..max_seqs.max(1)).map(|_| seq()).collect(),
             work: Work {
+                slots: vec![0.0; s * d],
+                row: vec![0.0; d.max(a)],
                 hn: vec![0.0; max_prompt * d],
                 kw: vec![0.0; max_prompt * a],
-                vw: vec![0.0; max_prompt * d],
+                ah: vec![0.0; s * d],
                 qw: vec![0.0; s * a],
                 att: vec![0.0; s * max_prompt],
                 u: vec![0.0; s * d],
@@ -138,12 +147,21 @@ impl<'w> MemoryHook<'w> {
         let (d, s, a, t) = (c.hidden, c.slots, c.key_dim, st.plan_start - st.write_from);
         let lw = self.w.layer(i);
         let (st, wk) = (&mut self.seqs[seq], &mut self.work);
-        // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw
+        // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw, as (att · n(H)) · W_vw
         norm_rows(&st.prompt[i][..t * d], d, &mut wk.hn[..t * d]);
-        matmul(&wk.hn[..t * d], lw.w_kw, d, a, &mut wk.kw[..t * a]);
-        matmul(&wk.hn[..t * d], lw.w_vw, d, d, &mut wk.vw[..t * d]);
-        norm_rows(lw.slots, d, &mut wk.u);
-        matmul(&wk.u, lw.w_qw, d, a, &mut wk.qw);
+        matmul_f16(
+            &wk.hn[..t * d],
+            lw.w_kw,
+            d,
+            a,
+            &mut wk.kw[..t * a],
+            &mut wk.row,
+        );
+        for (e, v) in wk.slots.iter_mut().zip(lw.slots) {
+            *e = v.to_f32();
+        }
+        norm_rows(&wk.slots, d, &mut wk.u);
+        matmul_f16(&wk.u, lw.w_qw, d, a, &mut wk.qw, &mut wk.row);
         let scale = 1.0 / (a as f32).sqrt();
         for j in 0..s {
             let row = &mut wk.att[j * t..(j + 1) * t];
@@ -153,18 +171,19 @@ impl<'w> MemoryHook<'w> {
             }
             softmax(row);
         }
-        matmul(&wk.att[..s * t], &wk.vw[..t * d], t, d, &mut wk.u);
+        matmul(&wk.att[..s * t], &wk.hn[..t * d], t, d, &mut wk.ah);
+        matmul_f16(&wk.ah, lw.w_vw, d, d, &mut wk.u, &mut wk.row);
         // g = σ(U W_up + b_up); M = g ⊙ U + (1 − g) ⊙ E
-        matmul(&wk.u, lw.w_up, d, d, &mut wk.gate);
+        matmul_f16(&wk.u, lw.w_up, d, d, &mut wk.gate, &mut wk.row);
         let m = &mut st.m[i];
         for (j, mj) in m.iter_mut().enumerate() {
-            let g = sigmoid(wk.gate[j] + lw.b_up[j % d]);
-            *mj = g * wk.u[j] + (1.0 - g) * lw.slots[j];
+            let g = sigmoid(wk.gate[j] + lw.b_up[j % d].to_f32());
+            *mj = g * wk.u[j] + (1.0 - g) * wk.slots[j];
         }
         // R = VQ(M); read keys n(M) W_kr.
-        vq::quantize(self.w.book(), c.unit_dim, m, &mut st.codes[i], &mut st.r[i]);
+        vq::quantize(&self.book, c.unit_dim, m, &mut st.codes[i], &mut st.r[i]);
         norm_rows(m, d, &mut wk.u);
-        matmul(&wk.u, lw.w_kr, d, a, &mut st.keys[i]);
+        matmul_f16(&wk.u, lw.w_kr, d, a, &mut st.keys[i], &mut wk.row);
         st.written[i] = true;
     }
 
@@ -175,7 +194,7 @@ impl<'w> MemoryHook<'w> {
         let (st, wk) = (&self.seqs[seq], &mut self.work);
         // p = softmax(n(x)W_qr · keysᵀ / √a); e = pM; r = pR; h = e + σ(g_o ⊙ e + b_o) ⊙ r
         norm_rows(x, d, &mut wk.xn);
-        matmul(&wk.xn, lw.w_qr, d, a, &mut wk.q);
+        matmul_f16(&wk.xn, lw.w_qr, d, a, &mut wk.q, &mut wk.row);
         let scale = 1.0 / (a as f32).sqrt();
         for (p, k) in wk.p.iter_mut().zip(st.keys[i].chunks_exact(a)) {
             *p = wk.q.iter().zip(k).map(|(u, v)| u * v).sum::<f32>() * scale;
@@ -196,11 +215,11 @@ impl<'w> MemoryHook<'w> {
             }
         }
         for k in 0..d {
-            let g = sigmoid(lw.g_o[k] * wk.h[k] + lw.b_o[k]);
+            let g = sigmoid(lw.g_o[k].to_f32() * wk.h[k] + lw.b_o[k].to_f32());
             wk.h[k] += g * wk.out[k];
         }
         // x += h W_o
-        matmul(&wk.h, lw.w_o, d, d, &mut wk.out);
+        matmul_f16(&wk.h, lw.w_o, d, d, &mut wk.out, &mut wk.row);
         for (v, o) in x.iter_mut().zip(&wk.out) {
             *v += o;
         }

@@ -145,6 +145,30 @@ pub(crate) fn matmul(x: &[f32], w: &[f32], m: usize, k: usize, out: &mut [f32]) 
     }
 }
 
+/// `out (n × k) = x (n × m) · w (m × k)` for f16 weights, all row-major. Each weight row
+/// is widened once into `row` (≥ k floats) and applied to every row of `x`.
+pub(crate) fn matmul_f16(
+    x: &[f32],
+    w: &[half::f16],
+    m: usize,
+    k: usize,
+    out: &mut [f32],
+    row: &mut [f32],
+) {
+    use half::slice::HalfFloatSliceExt;
+    out.fill(0.0);
+    let row = &mut row[..k];
+    for (r, wr) in w.chunks_exact(k).enumerate() {
+        wr.convert_to_f32_slice(row);
+        for (xr, or) in x.chunks_exact(m).zip(out.chunks_exact_mut(k)) {
+            let xv = xr[r];
+            for (o, &wv) in or.iter_mut().zip(row.iter()) {
+                *o += xv * wv;
+            }
+        }
+    }
+}
+
 /// In-place softmax of `x`.
 pub(crate) fn softmax(x: &mut [f32]) {
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -196,8 +220,14 @@ mod unit_tests {
     #[test]
     fn matmul_is_row_times_matrix() {
         // [1 2] · [[1 2 3] [4 5 6]] = [9 12 15]
+        let w = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
         let mut out = [0.0; 3];
-        matmul(&[1.0, 2.0], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3, &mut out);
+        matmul(&[1.0, 2.0], &w, 2, 3, &mut out);
         assert_eq!(out, [9.0, 12.0, 15.0]);
+        // The f16 product, two rows of x: [1 2] and [0 -1].
+        let w16: Vec<half::f16> = w.iter().map(|&v| half::f16::from_f32(v)).collect();
+        let (mut out, mut row) = ([0.0; 6], [0.0; 3]);
+        matmul_f16(&[1.0, 2.0, 0.0, -1.0], &w16, 2, 3, &mut out, &mut row);
+        assert_eq!(out, [9.0, 12.0, 15.0, -4.0, -5.0, -6.0]);
     }
 }

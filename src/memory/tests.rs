@@ -171,8 +171,9 @@ fn hook_matches_the_training_graph() {
     let g = GgufFile::open(&path).unwrap();
     let model = Model::load(&g, 1).unwrap();
     let cfg = tiny_cfg();
-    let tensors = live_weights(&cfg, 21);
-    let w = MemoryWeights::from_tensors(cfg.clone(), &tensors).unwrap();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 21)).unwrap();
+    // The graph gets the values the f16 bundle holds.
+    let tensors = w.tensors();
     let (tokens, w_len) = example();
     let mut hook = MemoryHook::new(&w, 1, 32);
     hook.begin(0, 0, w_len).unwrap();

@@ -1,11 +1,14 @@
 //! The parameters of a memory module and its procedure-book: seeded initialization (zero
 //! output projections, so the extended model starts as the base model), and a safetensors
-//! file memory-mapped at load whose f32 data the inference path borrows in place.
+//! file memory-mapped at load whose f16 data the inference path borrows in place (f16
+//! halves the bundle: four SmolLM2 memory layers take 9.2 MB instead of 18.4 MB; training
+//! and its checkpoints stay in f32).
 
 use std::collections::HashMap;
 use std::ops::Range;
 use std::path::Path;
 
+use half::f16;
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors};
 
@@ -92,26 +95,26 @@ struct LayerRanges {
 /// One memory layer's parameters, borrowed (matrices row-major, `in × out`).
 #[derive(Debug, Clone, Copy)]
 pub struct Layer<'a> {
-    pub slots: &'a [f32],
-    pub w_qw: &'a [f32],
-    pub w_kw: &'a [f32],
-    pub w_vw: &'a [f32],
-    pub w_up: &'a [f32],
-    pub b_up: &'a [f32],
-    pub w_qr: &'a [f32],
-    pub w_kr: &'a [f32],
-    pub g_o: &'a [f32],
-    pub b_o: &'a [f32],
-    pub w_o: &'a [f32],
+    pub slots: &'a [f16],
+    pub w_qw: &'a [f16],
+    pub w_kw: &'a [f16],
+    pub w_vw: &'a [f16],
+    pub w_up: &'a [f16],
+    pub b_up: &'a [f16],
+    pub w_qr: &'a [f16],
+    pub w_kr: &'a [f16],
+    pub g_o: &'a [f16],
+    pub b_o: &'a [f16],
+    pub w_o: &'a [f16],
 }
 
 enum Data {
-    /// A safetensors file; the f32 data starts at byte `start`.
+    /// A safetensors file; the f16 data starts at byte `start`.
     Mapped {
         map: Mmap,
         start: usize,
     },
-    Owned(Vec<f32>),
+    Owned(Vec<f16>),
 }
 
 /// The memory module's parameters and the procedure-book, mapped from a file or owned.
@@ -123,8 +126,8 @@ pub struct MemoryWeights {
 }
 
 impl MemoryWeights {
-    /// Takes tensors by name (f32, row-major), checking that every one of `cfg` is there
-    /// with its shape.
+    /// Takes tensors by name (f32, row-major, rounded to f16 here), checking that every
+    /// one of `cfg` is there with its shape.
     pub fn from_tensors(
         cfg: MemoryConfig,
         tensors: &[(String, Vec<usize>, Vec<f32>)],
@@ -142,7 +145,7 @@ impl MemoryWeights {
                 name.clone(),
                 (shape.clone(), data.len()..data.len() + values.len()),
             );
-            data.extend_from_slice(values);
+            data.extend(values.iter().map(|&v| f16::from_f32(v)));
         }
         Self::place(cfg, Data::Owned(data), &at, "(in memory)")
     }
@@ -159,19 +162,23 @@ impl MemoryWeights {
         let map = unsafe { Mmap::map(&f) }.map_err(|e| err(e.to_string()))?;
         let (header, meta) = SafeTensors::read_metadata(&map).map_err(|e| err(e.to_string()))?;
         let start = 8 + header;
-        if !(map.as_ptr() as usize + start).is_multiple_of(4) {
-            return Err(err("tensor data is not 4-byte aligned".into()));
+        if !(map.as_ptr() as usize + start).is_multiple_of(2) {
+            return Err(err("tensor data is not 2-byte aligned".into()));
         }
         let mut at = HashMap::new();
         for (name, info) in meta.tensors() {
-            if info.dtype != Dtype::F32 {
-                return Err(err(format!("tensor {name} is {:?}, not F32", info.dtype)));
+            if info.dtype != Dtype::F16 {
+                return Err(err(format!(
+                    "tensor {name} is {:?}; memory weights are stored as F16 (retrain or \
+                     re-save the bundle with this build)",
+                    info.dtype
+                )));
             }
             let (a, b) = info.data_offsets;
-            if !a.is_multiple_of(4) || !b.is_multiple_of(4) || start + b > map.len() {
+            if !a.is_multiple_of(2) || !b.is_multiple_of(2) || start + b > map.len() {
                 return Err(err(format!("tensor {name} has bad offsets {a}..{b}")));
             }
-            at.insert(name, (info.shape.clone(), a / 4..b / 4));
+            at.insert(name, (info.shape.clone(), a / 2..b / 2));
         }
         Self::place(cfg, Data::Mapped { map, start }, &at, &file)
     }
@@ -230,13 +237,13 @@ impl MemoryWeights {
         &self.cfg
     }
 
-    fn floats(&self) -> &[f32] {
+    fn floats(&self) -> &[f16] {
         match &self.data {
             Data::Owned(v) => v,
             Data::Mapped { map, start } => {
                 let bytes = &map[*start..];
-                // SAFETY: alignment was checked at open; every bit pattern is an f32.
-                let (pre, floats, _) = unsafe { bytes.align_to::<f32>() };
+                // SAFETY: alignment was checked at open; every bit pattern is an f16.
+                let (pre, floats, _) = unsafe { bytes.align_to::<f16>() };
                 debug_assert!(pre.is_empty());
                 floats
             }
@@ -262,11 +269,11 @@ impl MemoryWeights {
     }
 
     /// The procedure-book C, K × d.
-    pub fn book(&self) -> &[f32] {
+    pub fn book(&self) -> &[f16] {
         &self.floats()[self.book.clone()]
     }
 
-    /// Every tensor by name with its shape and values (to save or to resume training).
+    /// Every tensor by name with its shape and values as f32 (to save or to compare).
     pub fn tensors(&self) -> NamedTensors {
         let f = self.floats();
         let mut out = Vec::new();
@@ -292,28 +299,56 @@ impl MemoryWeights {
         out.into_iter()
             .map(|(n, r)| {
                 let shape = shapes[&n].clone();
-                (n, shape, f[r].to_vec())
+                (n, shape, f[r].iter().map(|v| v.to_f32()).collect())
             })
             .collect()
     }
 
-    /// Writes every tensor as f32 safetensors.
+    /// Writes every tensor as f16 safetensors, the bundle's memory file.
     pub fn save(&self, path: &Path) -> Result<(), MemoryError> {
-        save_tensors(&self.tensors(), path)
+        let t: Vec<(String, Vec<usize>, Vec<u8>)> = self
+            .tensors()
+            .into_iter()
+            .map(|(n, s, v)| {
+                let bytes = v
+                    .iter()
+                    .flat_map(|&x| f16::from_f32(x).to_le_bytes())
+                    .collect();
+                (n, s, bytes)
+            })
+            .collect();
+        write_tensors(Dtype::F16, &t, path)
     }
 }
 
-/// Writes named f32 tensors as a safetensors file.
+/// Writes named f32 tensors as a safetensors file (training checkpoints).
 pub fn save_tensors(
     tensors: &[(String, Vec<usize>, Vec<f32>)],
     path: &Path,
 ) -> Result<(), MemoryError> {
+    let t: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, s, v)| {
+            (
+                n.clone(),
+                s.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
+        })
+        .collect();
+    write_tensors(Dtype::F32, &t, path)
+}
+
+/// Writes tensors given as little-endian bytes of `dtype`.
+fn write_tensors(
+    dtype: Dtype,
+    tensors: &[(String, Vec<usize>, Vec<u8>)],
+    path: &Path,
+) -> Result<(), MemoryError> {
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
         .iter()
-        .map(|(n, shape, v)| {
-            // SAFETY: reinterpreting f32 values as their little-endian bytes.
-            let (_, bytes, _) = unsafe { v.align_to::<u8>() };
-            safetensors::tensor::TensorView::new(Dtype::F32, shape.clone(), bytes)
+        .map(|(n, shape, bytes)| {
+            safetensors::tensor::TensorView::new(dtype, shape.clone(), bytes)
                 .map(|t| (n.clone(), t))
         })
         .collect::<Result<_, _>>()
@@ -352,7 +387,15 @@ mod tests {
         let m = MemoryWeights::open(cfg(), &path).unwrap();
         assert_eq!(m.tensors(), w.tensors());
         assert_eq!(m.layer(1).w_vw, w.layer(1).w_vw);
-        assert!(m.layer(0).w_o.iter().all(|&v| v == 0.0));
+        assert!(m.layer(0).w_o.iter().all(|&v| v == f16::ZERO));
+        // Stored as f16: values come back rounded to f16, not more.
+        let (_, _, v) = &t[2];
+        let back = &w.tensors()[2].2;
+        assert!(
+            v.iter()
+                .zip(back)
+                .all(|(a, b)| (a - b).abs() <= 1e-3 * a.abs() + 1e-7)
+        );
         // A config that wants other shapes is refused, naming the tensor.
         let mut other = cfg();
         other.slots = 4;

@@ -15,7 +15,7 @@ use crate::pddl::ast::{Formula, Typed};
 use crate::pddl::{Domain, GroundTask, Problem};
 
 /// Version of the prompt and plan format; a bundle records the one it was trained with.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// The plan ends with this (the chat turn's end), which generation stops on.
 pub const END: &str = "<|im_end|>";
@@ -108,6 +108,12 @@ pub fn observation<'a>(d: &Domain, p: &'a Problem) -> Vec<&'a crate::pddl::ast::
 
 /// The task part: objects by type, the observation, the goal, then the plan marker (the
 /// assistant turn's opening, whose last token is the first to read memory).
+///
+/// Facts and goal atoms are written one a line as `predicate arg ...`, the plan's own
+/// syntax, so that an action's arguments are copied from lines of the same shape. Facts
+/// are grouped by predicate in the domain's declaration order (within a group in the
+/// view's order): the fact a step needs, such as the agent's location, always sits at
+/// the same place in the prompt.
 pub fn task_part(d: &Domain, p: &Problem, view: &View) -> String {
     let mut s = String::from("Objects:");
     let mut types: Vec<String> = Vec::new();
@@ -123,22 +129,61 @@ pub fn task_part(d: &Domain, p: &Problem, view: &View) -> String {
         }
         let _ = write!(s, " - {t};");
     }
-    s.push_str("\nState:");
+    s.push_str("\nState:\n");
     let facts = observation(d, p);
-    let order: Vec<usize> = if view.order.len() == facts.len() {
+    let mut order: Vec<usize> = if view.order.len() == facts.len() {
         view.order.clone()
     } else {
         (0..facts.len()).collect()
     };
+    let rank = |pred: &str| d.predicates.iter().position(|x| x.name == pred);
+    // Stable: within a predicate the view's order stays.
+    order.sort_by_key(|&i| rank(&facts[i].predicate));
     for i in order {
-        let _ = write!(s, " {}", view.apply(&facts[i].to_string()));
+        let f = facts[i];
+        line(
+            &mut s,
+            view,
+            &f.predicate,
+            f.args.iter().map(String::as_str),
+        );
     }
-    let _ = write!(
-        s,
-        "\nGoal: {}\n{END}\n<|im_start|>assistant\n",
-        view.apply(&p.goal.to_string())
-    );
+    s.push_str("Goal:\n");
+    let conjuncts = match &p.goal {
+        Formula::And(v) => v.as_slice(),
+        g => std::slice::from_ref(g),
+    };
+    for g in conjuncts {
+        match g {
+            Formula::Atom(a) => line(&mut s, view, &a.predicate, a.args.iter().map(term)),
+            Formula::Not(x) if matches!(**x, Formula::Atom(_)) => {
+                let Formula::Atom(a) = &**x else { continue };
+                s.push_str("not ");
+                line(&mut s, view, &a.predicate, a.args.iter().map(term));
+            }
+            other => {
+                let _ = writeln!(s, "{}", view.apply(&other.to_string()));
+            }
+        }
+    }
+    let _ = write!(s, "{END}\n<|im_start|>assistant\n");
     s
+}
+
+fn term(t: &crate::pddl::ast::Term) -> &str {
+    match t {
+        crate::pddl::ast::Term::Var(v) | crate::pddl::ast::Term::Const(v) => v,
+    }
+}
+
+/// `predicate arg ...` and a newline, arguments shown through `view`.
+fn line<'a>(s: &mut String, view: &View, predicate: &str, args: impl Iterator<Item = &'a str>) {
+    s.push_str(predicate);
+    for a in args {
+        s.push(' ');
+        s.push_str(view.name(a));
+    }
+    s.push('\n');
 }
 
 /// The compact plan text of operators `ops` of `task`, shown through `view`, ending with
@@ -222,9 +267,30 @@ mod tests {
         let k = domain_part(&d);
         assert!(k.contains("pre: (and (at ?y))"), "{k}");
         let t = task_part(&d, &p, &View::default());
-        assert!(t.contains("State: (at a)\n"), "{t}");
-        assert!(t.contains("Goal: (and (at c))"), "{t}");
+        assert!(t.contains("State:\nat a\nGoal:\nat c\n"), "{t}");
         assert!(t.ends_with("<|im_start|>assistant\n"));
+    }
+
+    #[test]
+    fn facts_are_grouped_by_predicate_in_domain_order() {
+        let d = Domain::parse(
+            "(define (domain d) (:predicates (p ?x) (q ?x)) (:action a :parameters (?x)
+              :precondition (p ?x) :effect (q ?x)))",
+            "d",
+        )
+        .unwrap();
+        let p = Problem::parse(
+            "(define (problem p) (:domain d) (:objects a b c)
+              (:init (q a) (p b) (q c)) (:goal (and (q b) (not (p c)))))",
+            "p",
+            &d,
+        )
+        .unwrap();
+        let t = task_part(&d, &p, &View::default());
+        assert!(
+            t.contains("State:\np b\nq a\nq c\nGoal:\nq b\nnot p c\n"),
+            "{t}"
+        );
     }
 
     #[test]
@@ -238,7 +304,7 @@ mod tests {
         let shown = |n: &str| v.rename[n].clone();
         assert_eq!(plan, format!("go {} {}\n{END}", shown("c"), shown("a")));
         let t = task_part(&d, &p, &v);
-        assert!(t.contains(&format!("(at {})", shown("c"))), "{t}");
+        assert!(t.contains(&format!("Goal:\nat {}\n", shown("c"))), "{t}");
         // The inverse view reads the plan back in the problem's names.
         assert_eq!(inverse(&v).apply(&plan), format!("go c a\n{END}"));
     }

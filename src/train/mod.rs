@@ -5,6 +5,7 @@
 //! plan tokens + λ·Σ VQ loss (commitment β), AdamW, the procedure-book by EMA with dead
 //! units re-seeded. Checkpoints allow resuming; the result is a bundle (`crate::bundle`).
 
+pub mod features;
 pub mod label;
 pub mod score;
 
@@ -17,7 +18,7 @@ use candle_core::{DType, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{self, Base, Manifest, Training};
-use crate::memory::graph::{self, Features, FrozenTop, MemoryVars, Vq};
+use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
 use crate::memory::vq::Ema;
 use crate::memory::weights::{Rng, init, save_tensors};
 use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
@@ -27,6 +28,7 @@ use crate::model::llama::Model;
 use crate::model::tokenizer::Tokenizer;
 use crate::pddl::{Domain, GroundTask, Problem};
 use crate::prompt::{self, View};
+use features::Examples;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -64,11 +66,45 @@ pub struct DomainData {
     pub domain: String,
     /// The folder of train problems, relative to the asset folder.
     pub train: String,
-    /// Only these problem files of `train` (all `.pddl` files when empty).
+    /// Only these problem files of `train`, paths relative to it, in this order (all
+    /// `.pddl` files of the folder when empty).
     #[serde(default)]
     pub problems: Vec<String>,
     /// The test folder `nesypr score` uses.
     pub test: String,
+    /// Named test splits: problem paths relative to `test` (VirtualHome's seen and unseen
+    /// sets). `nesypr score --split NAME` scores one.
+    #[serde(default)]
+    pub splits: BTreeMap<String, Vec<String>>,
+}
+
+impl DomainData {
+    /// The folder, the problem list (empty: the whole folder) and the metric tag of the
+    /// split `name`: `train` (the whole train folder, also problems a config held out),
+    /// `test` or one of `splits`.
+    pub fn split(&self, name: &str) -> Result<(&str, &[String], String), TrainError> {
+        let tag = |f: &str| f.rsplit('/').next().unwrap_or(f).to_string();
+        match name {
+            "train" => Ok((&self.train, &[], tag(&self.train))),
+            "test" => Ok((&self.test, &[], tag(&self.test))),
+            _ => match self.splits.get(name) {
+                Some(list) => Ok((&self.test, list, format!("{}_{name}", self.domain_tag()))),
+                None => Err(TrainError::Data(format!(
+                    "{}: no split `{name}`; splits: train, test{}",
+                    self.domain,
+                    self.splits
+                        .keys()
+                        .map(|k| format!(", {k}"))
+                        .collect::<String>()
+                ))),
+            },
+        }
+    }
+
+    fn domain_tag(&self) -> String {
+        let f = self.domain.rsplit('/').next().unwrap_or(&self.domain);
+        f.trim_end_matches(".pddl").to_string()
+    }
 }
 
 /// Optimization settings.
@@ -149,10 +185,14 @@ pub fn prepare_domain(
     })
 }
 
-/// The `.pddl` files of a folder under the asset folder, sorted by name (numerically
-/// where names differ only in a number).
+/// The problem files of a folder under the asset folder: those of `only` (paths relative
+/// to it, in that order), or every `.pddl` file of it sorted by name (numerically where
+/// names differ only in a number).
 pub fn problem_files(folder: &str, only: &[String]) -> Result<Vec<PathBuf>, TrainError> {
     let dir = crate::assets::dir().join(folder);
+    if !only.is_empty() {
+        return Ok(only.iter().map(|o| dir.join(o)).collect());
+    }
     let rd = std::fs::read_dir(&dir).map_err(|source| TrainError::Io {
         path: dir.clone(),
         source,
@@ -160,11 +200,6 @@ pub fn problem_files(folder: &str, only: &[String]) -> Result<Vec<PathBuf>, Trai
     let mut files: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "pddl"))
-        .filter(|p| {
-            only.is_empty()
-                || p.file_name()
-                    .is_some_and(|n| only.iter().any(|o| o.as_str() == n.to_string_lossy()))
-        })
         .collect();
     let key = |p: &PathBuf| {
         let s = p
@@ -176,6 +211,15 @@ pub fn problem_files(folder: &str, only: &[String]) -> Result<Vec<PathBuf>, Trai
     };
     files.sort_by_key(key);
     Ok(files)
+}
+
+/// A problem file's name as recorded: its path relative to `folder`'s asset directory.
+fn problem_name(folder: &str, file: &Path) -> String {
+    let dir = crate::assets::dir().join(folder);
+    file.strip_prefix(&dir)
+        .unwrap_or(file)
+        .to_string_lossy()
+        .to_string()
 }
 
 /// Tokens of an example: prefix ++ task ++ plan, and the position of the plan marker.
@@ -248,6 +292,9 @@ impl AdamW {
     }
 }
 
+/// The folder, beside the training config, where examples' features are cached.
+pub const FEATURE_CACHE: &str = ".features";
+
 /// What a training run reports.
 pub struct Report {
     pub manifest: Manifest,
@@ -255,33 +302,39 @@ pub struct Report {
 }
 
 /// Builds the training examples of every domain: labelled, viewed, tokenized, and their
-/// base-model features. Returns the features and the data record.
+/// base-model features, computed or found in the cache folder `cache`. Returns the
+/// examples and the data record.
 fn build_data(
     cfg: &TrainConfig,
     mem: &MemoryConfig,
     model: &Model,
     tok: &Tokenizer,
-    rng: &mut Rng,
-) -> Result<(Vec<Features>, Training), TrainError> {
+    base_sha: &str,
+    cache: &Path,
+) -> Result<(Examples, Training), TrainError> {
     let data = |e: &dyn std::fmt::Display| TrainError::Data(e.to_string());
     let mut record = Training::default();
-    let (mut examples, mut feats) = (Vec::new(), Vec::new());
+    let (mut examples, mut files) = (Vec::new(), Vec::new());
     for dd in &cfg.domains {
         let pd = prepare_domain(model, tok, &dd.domain)?;
         let mut used = Vec::new();
         for file in problem_files(&dd.train, &dd.problems)? {
             let p = Problem::from_file(&file, &pd.domain).map_err(|e| data(&e))?;
             let task = GroundTask::new(&pd.domain, &p).map_err(|e| data(&e))?;
-            let name = file
-                .file_name()
-                .map(|n| n.to_string_lossy().to_string())
-                .unwrap_or_default();
-            let Some(plan) = label::shortest_plan(&task, cfg.train.max_states) else {
+            let name = problem_name(&dd.train, &file);
+            let Some(label) = label::label(&task, cfg.train.max_states) else {
                 record.unsolved.push(format!("{}/{name}", dd.train));
                 continue;
             };
+            record.optimal_labels += label.optimal as usize;
+            let plan = label.ops;
             let mut views = vec![View::default()];
-            views.extend((0..cfg.train.augment).map(|_| prompt::random_view(&pd.domain, &p, rng)));
+            // Each problem's views come from its own generator, so that a larger `augment`
+            // keeps the views of a smaller one (and their cached features).
+            let mut rng = view_rng(cfg.train.seed, &dd.domain, &name);
+            views.extend(
+                (0..cfg.train.augment).map(|_| prompt::random_view(&pd.domain, &p, &mut rng)),
+            );
             for v in views {
                 let t = prompt::task_part(&pd.domain, &p, &v);
                 let pl = prompt::plan_part(&task, &plan, &v);
@@ -295,22 +348,38 @@ fn build_data(
             &format!("features {}", pd.domain.name),
         );
         let mut scratch = model.scratch(64, 1);
+        let from = pd.prefix_tokens.len();
         for (tokens, plan_start) in examples.drain(..) {
             record.examples += 1;
-            let f = graph::extract(
-                model,
-                &mut scratch,
-                mem,
-                Some(&pd.prefix),
-                &tokens,
-                plan_start,
-            )?;
+            record.tokens += tokens.len();
+            let path = features::path(cache, base_sha, &mem.layers, from, &tokens, plan_start);
+            if !path.exists() {
+                let f = graph::extract(
+                    model,
+                    &mut scratch,
+                    mem,
+                    Some(&pd.prefix),
+                    &tokens,
+                    plan_start,
+                )?;
+                features::write(&path, &f)?;
+            }
             bar.inc(1);
-            feats.push(f);
+            files.push(path);
         }
         bar.finish();
     }
-    Ok((feats, record))
+    Ok((Examples::OnDisk(files), record))
+}
+
+/// The generator of one problem's augmentation views: seeded by the training seed and a
+/// hash of the domain and problem names.
+fn view_rng(seed: u64, domain: &str, problem: &str) -> Rng {
+    use sha2::{Digest, Sha256};
+    let h = Sha256::digest(format!("{domain}\n{problem}").as_bytes());
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&h[..8]);
+    Rng::new(seed ^ u64::from_le_bytes(b))
 }
 
 fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
@@ -345,9 +414,10 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
     };
     mem.check(mc.layers)?;
     let s = &cfg.train;
-    let mut rng = Rng::new(s.seed);
     let t0 = Instant::now();
-    let (feats, mut record) = build_data(&cfg, &mem, &model, &tok, &mut rng)?;
+    let base_sha = bundle::sha256_file(&gguf_path)?;
+    let cache = config_path.with_file_name(FEATURE_CACHE);
+    let (feats, mut record) = build_data(&cfg, &mem, &model, &tok, &base_sha, &cache)?;
     record.features_s = t0.elapsed().as_secs_f64();
     eprintln!(
         "{} examples' features in {:.0} s",
@@ -427,7 +497,7 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
         fingerprint: String::new(),
         base: Base {
             file: cfg.base.clone(),
-            sha256: bundle::sha256_file(&gguf_path)?,
+            sha256: base_sha,
             architecture: mc.arch.clone(),
             blocks: mc.layers,
             hidden: mc.hidden,
@@ -473,7 +543,7 @@ impl Trainer {
     pub fn step(
         &mut self,
         top: &FrozenTop,
-        feats: &[Features],
+        feats: &Examples,
         s: &Settings,
     ) -> Result<(f64, f64), TrainError> {
         if self.order.is_empty() {
@@ -485,7 +555,7 @@ impl Trainer {
         let Some(i) = self.order.pop() else {
             return Err(TrainError::Data("no training example".into()));
         };
-        let (losses, _) = graph::forward(top, &self.vars, &feats[i], Vq::StraightThrough)?;
+        let (losses, _) = graph::forward(top, &self.vars, &*feats.get(i)?, Vq::StraightThrough)?;
         // The codebook term ‖sg(M) − R‖² has no gradient (C follows the EMA).
         let total = (&losses.ce + (&losses.vq * (s.lambda * s.beta))?)?;
         let grads = total.backward()?;
@@ -513,13 +583,13 @@ impl Trainer {
     pub fn evaluate(
         &self,
         top: &FrozenTop,
-        feats: &[Features],
+        feats: &Examples,
         s: &Settings,
     ) -> Result<(f64, f64, Vec<usize>), TrainError> {
         let (mut ce, mut vq) = (0.0, 0.0);
         let mut usage = vec![0usize; self.vars.cfg.units];
-        for f in feats {
-            let (l, _) = graph::forward(top, &self.vars, f, Vq::StraightThrough)?;
+        for i in 0..feats.len() {
+            let (l, _) = graph::forward(top, &self.vars, &*feats.get(i)?, Vq::StraightThrough)?;
             ce += l.ce.to_scalar::<f32>()? as f64;
             vq += l.vq.to_scalar::<f32>()? as f64 * (1.0 + s.beta);
             for w in &l.written {
@@ -662,12 +732,13 @@ mod tests {
         let mut rng = Rng::new(7);
         let mut scratch = model.scratch(16, 1);
         // Six examples: random prompts, each with its own random 8-token "plan".
-        let feats: Vec<Features> = (0..6)
+        let feats: Vec<graph::Features> = (0..6)
             .map(|_| {
                 let tokens: Vec<u32> = (0..24).map(|_| rng.below(VOCAB) as u32).collect();
                 graph::extract(&model, &mut scratch, &mem, None, &tokens, 15).unwrap()
             })
             .collect();
+        let feats = Examples::InMemory(feats);
         let top =
             FrozenTop::from_tensors(model.config(), mem.layers[0] + 1, &t, DType::F32).unwrap();
         let s = settings();

@@ -12,7 +12,7 @@ use crate::model::tokenizer::Tokenizer;
 use crate::pddl::{GroundTask, Problem, Step};
 use crate::prompt::{self, View};
 
-use super::{TrainError, label, prepare_domain, problem_files};
+use super::{TrainError, prepare_domain, problem_files};
 
 /// One problem's outcome.
 #[derive(Debug, Clone)]
@@ -81,6 +81,8 @@ pub struct Split<'a> {
     pub domain: &'a str,
     /// The problem folder, relative to the asset folder.
     pub folder: &'a str,
+    /// Only these problems of the folder (paths relative to it); all when empty.
+    pub problems: &'a [String],
     /// At most this many (solvable) problems, in name order.
     pub limit: Option<usize>,
     pub max_tokens: usize,
@@ -98,6 +100,7 @@ pub fn score_split(
     let Split {
         domain: domain_file,
         folder,
+        problems,
         limit,
         max_tokens,
     } = split;
@@ -110,17 +113,16 @@ pub fn score_split(
         max_tokens,
         tokens: tok.control_tokens().to_vec(),
     };
-    for file in problem_files(folder, &[])? {
+    for file in problem_files(folder, problems)? {
         if limit.is_some_and(|l| out.problems.len() >= l) {
             break;
         }
-        let name = file
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_default();
+        let name = super::problem_name(folder, &file);
         let p = Problem::from_file(&file, &pd.domain).map_err(|e| data(&e))?;
         let task = GroundTask::new(&pd.domain, &p).map_err(|e| data(&e))?;
-        if label::shortest_plan(&task, 1_000_000).is_none() {
+        if crate::planner::search(&task, &crate::planner::Config::satisficing())
+            .is_ok_and(|r| r.status == crate::planner::Status::Unsolvable)
+        {
             out.unsolvable.push(name);
             continue;
         }
