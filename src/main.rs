@@ -63,7 +63,8 @@ enum Command {
         /// The bundle folder.
         #[arg(long)]
         bundle: PathBuf,
-        /// `test` or `train`: the folder named in the training config.
+        /// `test`, `train` or a named split of the training config (VirtualHome's `seen`,
+        /// `unseen`).
         #[arg(long, default_value = "test")]
         split: String,
         /// Score the base model alone, without the bundle's memory.

@@ -160,7 +160,7 @@ fn a_bank_file_of_another_bundle_is_refused() {
         capacity_plus: nesypr::runtime::DEFAULT_BANK_CAPACITY,
         capacity_minus: nesypr::runtime::DEFAULT_BANK_CAPACITY,
     };
-    let gram = Gram::from_book(b.weights.book(), m.units, m.unit_dim).unwrap();
+    let gram = Gram::from_book(&b.weights.book_f32(), m.units, m.unit_dim).unwrap();
     drop(Banks::open(&file, &[7; 32], shape, gram, 0.95).unwrap());
     let e = Runtime::open(&bundle(), options(&file))
         .err()

@@ -11,14 +11,18 @@
 use std::ops::Deref;
 
 use super::weights::{Layer, MemoryWeights};
-use super::{MemoryError, matmul, norm_rows, sigmoid, softmax, vq};
+use super::{MemoryError, matmul, matmul_f16, norm_rows, sigmoid, softmax, vq};
 use crate::model::llama::{BlockHook, RowInfo};
 
 /// Scratch of the write (sized for the longest prompt) and of the read of one row.
 struct Work {
     hn: Vec<f32>,
     kw: Vec<f32>,
-    vw: Vec<f32>,
+    /// The slots E widened to f32 (S × D), and one widened weight row (D).
+    slots: Vec<f32>,
+    row: Vec<f32>,
+    /// att · n(H), S × D.
+    ah: Vec<f32>,
     qw: Vec<f32>,
     att: Vec<f32>,
     u: Vec<f32>,
@@ -35,6 +39,8 @@ struct Work {
 /// the hook beside them.
 pub struct MemoryHook<W: Deref<Target = MemoryWeights>> {
     w: W,
+    /// The procedure-book widened to f32 (K × d), for the nearest-unit search.
+    book: Vec<f32>,
     max_prompt: usize,
     /// Rows at positions `write_from..plan_start` write memory; rows from `plan_start` on
     /// read it; rows before `write_from` (a shared prefix) do neither.
@@ -66,6 +72,7 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
         let (d, s, a, l) = (c.hidden, c.slots, c.key_dim, c.layers.len());
         let per_layer = |n: usize| vec![vec![0.0; n]; l];
         Self {
+            book: w.book_f32(),
             max_prompt,
             write_from: 0,
             plan_start: 0,
@@ -80,7 +87,9 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
             work: Work {
                 hn: vec![0.0; max_prompt * d],
                 kw: vec![0.0; max_prompt * a],
-                vw: vec![0.0; max_prompt * d],
+                slots: vec![0.0; s * d],
+                row: vec![0.0; d.max(a)],
+                ah: vec![0.0; s * d],
                 qw: vec![0.0; s * a],
                 att: vec![0.0; s * max_prompt],
                 u: vec![0.0; s * d],
@@ -185,7 +194,7 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
             .r
             .get_mut(seq)
             .ok_or_else(|| MemoryError::Hook(format!("no sequence {seq}")))?;
-        let book = self.w.book();
+        let book = &self.book;
         let per_layer = c.slots * q;
         for (layer, layer_codes) in r.iter_mut().zip(codes.chunks_exact(per_layer)) {
             for (unit, &k) in layer.chunks_exact_mut(d).zip(layer_codes) {
@@ -207,12 +216,21 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
         let per_layer = s * c.chunks();
         let lw = self.w.layer(i);
         let wk = &mut self.work;
-        // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw
+        // U = softmax(n(E)W_qw (n(H)W_kw)ᵀ / √a) · n(H)W_vw, as (att · n(H)) · W_vw
         norm_rows(&self.prompt[i][..t * d], d, &mut wk.hn[..t * d]);
-        matmul(&wk.hn[..t * d], lw.w_kw, d, a, &mut wk.kw[..t * a]);
-        matmul(&wk.hn[..t * d], lw.w_vw, d, d, &mut wk.vw[..t * d]);
-        norm_rows(lw.slots, d, &mut wk.u);
-        matmul(&wk.u, lw.w_qw, d, a, &mut wk.qw);
+        matmul_f16(
+            &wk.hn[..t * d],
+            lw.w_kw,
+            d,
+            a,
+            &mut wk.kw[..t * a],
+            &mut wk.row,
+        );
+        for (e, v) in wk.slots.iter_mut().zip(lw.slots) {
+            *e = v.to_f32();
+        }
+        norm_rows(&wk.slots, d, &mut wk.u);
+        matmul_f16(&wk.u, lw.w_qw, d, a, &mut wk.qw, &mut wk.row);
         let scale = 1.0 / (a as f32).sqrt();
         for j in 0..s {
             let row = &mut wk.att[j * t..(j + 1) * t];
@@ -222,24 +240,25 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
             }
             softmax(row);
         }
-        matmul(&wk.att[..s * t], &wk.vw[..t * d], t, d, &mut wk.u);
+        matmul(&wk.att[..s * t], &wk.hn[..t * d], t, d, &mut wk.ah);
+        matmul_f16(&wk.ah, lw.w_vw, d, d, &mut wk.u, &mut wk.row);
         // g = σ(U W_up + b_up); M = g ⊙ U + (1 − g) ⊙ E
-        matmul(&wk.u, lw.w_up, d, d, &mut wk.gate);
+        matmul_f16(&wk.u, lw.w_up, d, d, &mut wk.gate, &mut wk.row);
         let m = &mut self.m[i];
         for (j, mj) in m.iter_mut().enumerate() {
-            let g = sigmoid(wk.gate[j] + lw.b_up[j % d]);
-            *mj = g * wk.u[j] + (1.0 - g) * lw.slots[j];
+            let g = sigmoid(wk.gate[j] + lw.b_up[j % d].to_f32());
+            *mj = g * wk.u[j] + (1.0 - g) * wk.slots[j];
         }
         // R = VQ(M), read by every sequence until one is given another; keys n(M) W_kr.
         let (first, rest) = self.r.split_at_mut(1);
         let r0 = &mut first[0][i];
         let codes = &mut self.codes[i * per_layer..][..per_layer];
-        vq::quantize(self.w.book(), c.unit_dim, m, codes, r0);
+        vq::quantize(&self.book, c.unit_dim, m, codes, r0);
         for other in rest {
             other[i].copy_from_slice(r0);
         }
         norm_rows(m, d, &mut wk.u);
-        matmul(&wk.u, lw.w_kr, d, a, &mut self.keys[i]);
+        matmul_f16(&wk.u, lw.w_kr, d, a, &mut self.keys[i], &mut wk.row);
         self.written[i] = true;
     }
 
@@ -256,7 +275,7 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
         };
         // p = softmax(n(x)W_qr · keysᵀ / √a); e = pM; r = pR; h = e + σ(g_o ⊙ e + b_o) ⊙ r
         norm_rows(x, d, &mut wk.xn);
-        matmul(&wk.xn, lw.w_qr, d, a, &mut wk.q);
+        matmul_f16(&wk.xn, lw.w_qr, d, a, &mut wk.q, &mut wk.row);
         let scale = 1.0 / (a as f32).sqrt();
         for (p, k) in wk.p.iter_mut().zip(self.keys[i].chunks_exact(a)) {
             *p = wk.q.iter().zip(k).map(|(u, v)| u * v).sum::<f32>() * scale;
@@ -277,11 +296,11 @@ impl<W: Deref<Target = MemoryWeights>> MemoryHook<W> {
             }
         }
         for k in 0..d {
-            let g = sigmoid(lw.g_o[k] * wk.h[k] + lw.b_o[k]);
+            let g = sigmoid(lw.g_o[k].to_f32() * wk.h[k] + lw.b_o[k].to_f32());
             wk.h[k] += g * wk.out[k];
         }
         // x += h W_o
-        matmul(&wk.h, lw.w_o, d, d, &mut wk.out);
+        matmul_f16(&wk.h, lw.w_o, d, d, &mut wk.out, &mut wk.row);
         for (v, o) in x.iter_mut().zip(&wk.out) {
             *v += o;
         }

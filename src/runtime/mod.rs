@@ -348,7 +348,7 @@ impl Runtime {
             capacity_plus: opts.bank_capacity,
             capacity_minus: opts.bank_capacity,
         };
-        let gram = Gram::from_book(bundle.weights.book(), mc.units, mc.unit_dim)?;
+        let gram = Gram::from_book(&bundle.weights.book_f32(), mc.units, mc.unit_dim)?;
         let threshold = crate::bank::DEFAULT_THRESHOLD;
         let banks = match &opts.banks {
             Some(path) => Banks::open(path, &fingerprint(&bundle)?, shape, gram, threshold)?,

@@ -8,9 +8,10 @@ use std::path::Path;
 
 use crate::bundle::Manifest;
 use crate::pddl::{Domain, GroundTask, Problem};
+use crate::planner::{self, Status};
 use crate::runtime::{PlanOutcome, Runtime, RuntimeOptions, check_plan};
 
-use super::{TrainConfig, TrainError, label, problem_files};
+use super::{TrainConfig, TrainError, problem_files};
 
 /// One problem's outcome.
 #[derive(Debug, Clone)]
@@ -88,6 +89,8 @@ pub struct Split<'a> {
     pub domain: &'a str,
     /// The problem folder, relative to the asset folder.
     pub folder: &'a str,
+    /// Only these problems of the folder (paths relative to it); all when empty.
+    pub problems: &'a [String],
     /// At most this many (solvable) problems, in name order.
     pub limit: Option<usize>,
 }
@@ -103,17 +106,19 @@ pub fn score_split(
     let domain =
         Domain::from_file(&crate::assets::dir().join(split.domain)).map_err(|e| data(&e))?;
     let mut out = SplitScore::default();
-    for (id, file) in problem_files(split.folder, &[])?.into_iter().enumerate() {
+    for (id, file) in problem_files(split.folder, split.problems)?
+        .into_iter()
+        .enumerate()
+    {
         if split.limit.is_some_and(|l| out.problems.len() >= l) {
             break;
         }
-        let name = file
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_default();
+        let name = super::problem_name(split.folder, &file);
         let p = Problem::from_file(&file, &domain).map_err(|e| data(&e))?;
         let task = GroundTask::new(&domain, &p).map_err(|e| data(&e))?;
-        if label::shortest_plan(&task, 1_000_000).is_none() {
+        if planner::search(&task, &planner::Config::satisficing())
+            .is_ok_and(|r| r.status == Status::Unsolvable)
+        {
             out.unsolvable.push(name);
             continue;
         }
@@ -151,17 +156,17 @@ pub fn score_bundle(
     let mut rt = Runtime::open(dir, opts)?;
     let mut rows = Vec::new();
     for d in &cfg.domains {
-        let folder = if split == "train" { &d.train } else { &d.test };
+        let (folder, problems, tag) = d.split(split)?;
         let score = score_split(
             &mut rt,
             Split {
                 domain: &d.domain,
                 folder,
+                problems,
                 limit,
             },
             on_problem,
         )?;
-        let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
         rows.push(SplitRow { tag, score });
     }
     if record {
