@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, pddl, train};
+use nesypr::{bundle, eval, pddl, train};
 
 #[derive(Parser)]
 #[command(
@@ -82,6 +82,48 @@ enum Command {
         verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+    },
+    /// Continual evaluation on a suite (the paper's experiments): seeded orders, binary
+    /// feedback only; writes eval/results/SUITE/CONFIG.{json,md} and rebuilds the summary
+    /// (eval/results/README.md) with the paper's numbers and the CSR plots.
+    Eval {
+        /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
+        /// virtualhome-environment.
+        #[arg(long, required_unless_present = "refresh_cache")]
+        suite: Option<String>,
+        /// The agent: planner or planner-optimal.
+        #[arg(long, default_value = "planner")]
+        config: String,
+        /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
+        #[arg(long)]
+        seeds: Option<usize>,
+        /// Task sets, comma-separated (default: all of the suite's).
+        #[arg(long, value_delimiter = ',')]
+        sets: Vec<String>,
+        /// The first N tasks of each order only.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Fraction of the observation's facts removed (seeded), open loop.
+        #[arg(long, default_value_t = 0.0)]
+        drop: f64,
+        /// Phases of the CSR curve and the continual analysis.
+        #[arg(long, default_value_t = 15)]
+        phases: usize,
+        /// Re-evaluate the tasks met so far after every phase (FWT, BWT, FR, RR).
+        #[arg(long)]
+        continual: bool,
+        /// Closed-loop step budget.
+        #[arg(long, default_value_t = 30)]
+        step_budget: usize,
+        /// The planner's time limit per plan, seconds.
+        #[arg(long)]
+        timeout: Option<f64>,
+        #[arg(long, default_value = "eval/results")]
+        out: PathBuf,
+        /// Recompute eval/optimal.json (A*, LM-cut on every problem) and the VirtualHome
+        /// split from it, then exit.
+        #[arg(long)]
+        refresh_cache: bool,
     },
     /// Run a plan on a PDDL problem: the first failing step and precondition, the
     /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
@@ -274,6 +316,40 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 m.metrics.extend(metrics);
                 m.write(&dir)?;
             }
+        }
+        Command::Eval {
+            suite,
+            config,
+            seeds,
+            sets,
+            limit,
+            drop,
+            phases,
+            continual,
+            step_budget,
+            timeout,
+            out,
+            refresh_cache,
+        } => {
+            if refresh_cache {
+                eval::run::refresh_cache()?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            let opts = eval::EvalOptions {
+                suite: suite.unwrap_or_default(),
+                agent: eval::AgentSpec::parse(&config, timeout)?,
+                orders: seeds,
+                sets,
+                limit,
+                drop,
+                phases,
+                continual,
+                step_budget,
+                out,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            let r = eval::run(&opts)?;
+            println!("{}", eval::report::run_markdown(&r));
         }
         Command::Validate {
             domain,

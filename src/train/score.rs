@@ -15,7 +15,7 @@ use crate::prompt::{self, View};
 use super::{TrainError, label, prepare_domain, problem_files};
 
 /// One problem's outcome.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ProblemScore {
     pub problem: String,
     pub success: bool,

@@ -1,0 +1,261 @@
+//! `nesypr eval` end to end on the real assets (the CI smoke evaluation), and the committed
+//! caches it relies on: optimal lengths and the VirtualHome split.
+
+use std::path::Path;
+use std::process::Command;
+
+use nesypr::eval::optimal::{OPTIMAL_FILE, Optimal};
+use nesypr::eval::suite::{SPLIT_FILE, VH_PROBLEMS, VhSplit, asset_paths};
+use nesypr::eval::{Loop, RunResult};
+
+fn eval(out: &Path, args: &[&str]) -> RunResult {
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .arg("eval")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("run nesypr");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let suite = args[args.iter().position(|&a| a == "--suite").unwrap() + 1];
+    let config = args[args.iter().position(|&a| a == "--config").unwrap() + 1];
+    let drop = args
+        .iter()
+        .position(|&a| a == "--drop")
+        .map_or(String::new(), |i| {
+            format!(
+                "-drop{}",
+                (args[i + 1].parse::<f64>().unwrap() * 100.0).round()
+            )
+        });
+    let json = out.join(suite).join(format!("{config}{drop}.json"));
+    let text = std::fs::read_to_string(&json).unwrap_or_else(|e| panic!("{}: {e}", json.display()));
+    serde_json::from_str(&text).expect("results parse")
+}
+
+#[test]
+fn planner_open_loop_smoke_with_continual_phases() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = eval(
+        dir.path(),
+        &[
+            "--suite",
+            "minecraft",
+            "--config",
+            "planner",
+            "--seeds",
+            "2",
+            "--limit",
+            "6",
+            "--phases",
+            "3",
+            "--continual",
+        ],
+    );
+    assert_eq!(r.mode, Loop::Open);
+    assert_eq!(
+        r.sets.iter().map(|s| s.set.as_str()).collect::<Vec<_>>(),
+        ["train", "test"]
+    );
+    let test = &r.sets[1];
+    assert_eq!((test.tasks, test.of, test.streams.len()), (6, 389, 2));
+    // The two orders are different permutations of the test split.
+    let names = |k: usize| {
+        test.streams[k]
+            .records
+            .iter()
+            .map(|t| t.score.problem.clone())
+            .collect::<Vec<_>>()
+    };
+    assert_ne!(names(0), names(1));
+    // A complete planner on full observations solves every solvable task, optimally or close.
+    assert_eq!(
+        (test.csr.mean, test.cgc.mean, test.exe.mean),
+        (100.0, 100.0, 100.0)
+    );
+    assert!(test.spl.mean > 0.5 && test.spl.mean <= 1.0);
+    assert!(test.streams[0].records.iter().all(|t| t.optimal.is_some()));
+    // It does not adapt: every transfer metric is 0.
+    for s in &test.streams {
+        let c = s.continual.as_ref().expect("continual analysis");
+        assert_eq!(c.len(), 3);
+        assert!(c.iter().all(|p| p.sr == 100.0
+            && p.fwt == 0.0
+            && p.bwt == 0.0
+            && p.fr == 0.0
+            && p.rr == 0.0));
+    }
+    for f in [
+        "minecraft/planner.md",
+        "minecraft/csr-test.svg",
+        "README.md",
+    ] {
+        assert!(dir.path().join(f).is_file(), "{f}");
+    }
+    let md = std::fs::read_to_string(dir.path().join("README.md")).unwrap();
+    assert!(
+        md.contains("paper: NeSyPr (app:tab:main:open, line 1881) | test | | 65.2 ± 1.4"),
+        "{md}"
+    );
+}
+
+#[test]
+fn incomplete_observations_break_the_planner() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = eval(
+        dir.path(),
+        &[
+            "--suite",
+            "minecraft",
+            "--config",
+            "planner",
+            "--seeds",
+            "1",
+            "--limit",
+            "20",
+            "--sets",
+            "test",
+        ],
+    );
+    let half = eval(
+        dir.path(),
+        &[
+            "--suite",
+            "minecraft",
+            "--config",
+            "planner",
+            "--seeds",
+            "1",
+            "--limit",
+            "20",
+            "--sets",
+            "test",
+            "--drop",
+            "0.5",
+        ],
+    );
+    assert_eq!(full.sets[0].csr.mean, 100.0);
+    let recs = &half.sets[0].streams[0].records;
+    assert!(recs.iter().all(|t| t.dropped > 0));
+    assert!(
+        half.sets[0].csr.mean < 100.0,
+        "half the facts gone, yet every plan worked"
+    );
+    let md = std::fs::read_to_string(dir.path().join("README.md")).unwrap();
+    assert!(
+        md.contains("| planner | test | 100.0 ± 0.0 (20 tasks) |"),
+        "{md}"
+    );
+    assert!(md.contains("Success (%) within a time budget"), "{md}");
+}
+
+#[test]
+fn planner_closed_loop_smoke() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = eval(
+        dir.path(),
+        &[
+            "--suite",
+            "virtualhome-behavior",
+            "--config",
+            "planner",
+            "--seeds",
+            "1",
+            "--limit",
+            "3",
+            "--sets",
+            "unseen",
+        ],
+    );
+    assert_eq!(r.mode, Loop::Closed);
+    let s = &r.sets[0];
+    assert_eq!((s.tasks, s.of), (3, 52));
+    assert_eq!(s.csr.mean, 100.0);
+    // Each step re-plans from the observed state and takes one action: the episode is as
+    // long as the plan.
+    for t in &s.streams[0].records {
+        assert_eq!(t.score.steps, t.score.executable);
+        assert!(t.score.steps >= t.optimal.unwrap());
+    }
+}
+
+#[test]
+fn bad_options_are_clear_errors() {
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--suite", "blocksworld"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown suite 'blocksworld'"));
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--suite", "virtualhome-behavior", "--drop", "0.3"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("open-loop suites only"));
+}
+
+#[test]
+fn committed_split_follows_its_rule() {
+    let opt = Optimal::read(Path::new(OPTIMAL_FILE)).unwrap();
+    let mut types: Vec<String> = std::fs::read_dir(nesypr::assets::dir().join(VH_PROBLEMS))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    types.sort();
+    let mut problems = Vec::new();
+    for t in types {
+        for p in asset_paths(&format!("{VH_PROBLEMS}/{t}")).unwrap() {
+            let solvable = opt.length(&p).unwrap().is_some();
+            problems.push((p, solvable));
+        }
+    }
+    assert_eq!(problems.len(), 338);
+    let split = VhSplit::read(Path::new(SPLIT_FILE)).unwrap();
+    assert_eq!(split, VhSplit::derive(&problems));
+    assert_eq!(
+        (split.train.len(), split.seen.len(), split.unseen.len()),
+        (77, 112, 52)
+    );
+    assert_eq!(split.unsolvable.len(), 8);
+    let train_types: std::collections::HashSet<&str> = split
+        .train
+        .iter()
+        .map(|p| nesypr::eval::suite::task_type(p))
+        .collect();
+    assert!(
+        split
+            .unseen
+            .iter()
+            .all(|p| !train_types.contains(nesypr::eval::suite::task_type(p)))
+    );
+    assert!(split.seen.iter().all(|p| !split.train.contains(p)));
+}
+
+#[test]
+fn optimal_cache_agrees_with_the_planner_on_a_sample() {
+    let opt = Optimal::read(Path::new(OPTIMAL_FILE)).unwrap();
+    assert_eq!(opt.lengths.len(), 1308);
+    assert_eq!(
+        opt.lengths
+            .iter()
+            .filter(|(k, v)| k.contains("minecraft_test") && v.is_none())
+            .count(),
+        11
+    );
+    for domain in ["minecraft", "rearrangement", "glibrearrangement"] {
+        let sample: Vec<String> = opt
+            .lengths
+            .keys()
+            .filter(|k| k.starts_with(&format!("pddlgym/{domain}")))
+            .step_by(37)
+            .cloned()
+            .collect();
+        let mut fresh = Optimal::default();
+        fresh
+            .compute(&format!("pddlgym/{domain}.pddl"), &sample, &mut |_, _| {})
+            .unwrap();
+        for (k, v) in &fresh.lengths {
+            assert_eq!(opt.lengths[k], *v, "{k}");
+        }
+    }
+}
