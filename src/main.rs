@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, eval, pddl, train};
+use nesypr::{bundle, eval, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -89,11 +89,23 @@ enum Command {
     Eval {
         /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
         /// virtualhome-environment.
-        #[arg(long, required_unless_present = "refresh_cache")]
+        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split"])]
         suite: Option<String>,
-        /// The agent: planner or planner-optimal.
-        #[arg(long, default_value = "planner")]
+        /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
+        /// follow-minus, without-book, base (no memory module), planner or planner-optimal.
+        #[arg(long, default_value = "full")]
         config: String,
+        /// The runtime's decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// The bundle folder (default: models/ and the suite's domain).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Tokens a plan may have.
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
         /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
         #[arg(long)]
         seeds: Option<usize>,
@@ -124,6 +136,41 @@ enum Command {
         /// split from it, then exit.
         #[arg(long)]
         refresh_cache: bool,
+        /// Re-derive only the VirtualHome split from the committed eval/optimal.json, then
+        /// exit.
+        #[arg(long)]
+        refresh_split: bool,
+    },
+    /// A whole plan for a task in one inference, with contrastive planning against the
+    /// procedure banks; prints the plan, its validation and the latency split.
+    Plan {
+        /// The bundle folder (e.g. models/minecraft).
+        #[arg(long)]
+        bundle: PathBuf,
+        domain: PathBuf,
+        problem: PathBuf,
+        /// The bank file (created if missing; tied to the bundle). Default: banks in memory.
+        #[arg(long)]
+        banks: Option<PathBuf>,
+        /// Decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// full, plus-only, minus-only, without-cp, follow-plus or follow-minus.
+        #[arg(long, default_value = "full")]
+        ablation: String,
+        /// "w/o the procedure-book": the plan reads M in place of R (with without-cp).
+        #[arg(long)]
+        without_book: bool,
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        /// Closed loop: stop after this many actions.
+        #[arg(long)]
+        max_actions: Option<usize>,
+        /// Give the banks the validator's verdict as the task's feedback.
+        #[arg(long)]
+        feedback: bool,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
     },
     /// Run a plan on a PDDL problem: the first failing step and precondition, the
     /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
@@ -171,7 +218,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", report(&e));
             ExitCode::FAILURE
         }
     }
@@ -320,6 +367,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Eval {
             suite,
             config,
+            constrain,
+            bundle,
+            max_tokens,
+            threads,
             seeds,
             sets,
             limit,
@@ -330,14 +381,24 @@ fn run(cli: Cli) -> Result<ExitCode> {
             timeout,
             out,
             refresh_cache,
+            refresh_split,
         } => {
-            if refresh_cache {
-                eval::run::refresh_cache()?;
+            if refresh_cache || refresh_split {
+                eval::run::refresh_cache(refresh_cache)?;
                 return Ok(ExitCode::SUCCESS);
             }
+            let suite = suite.unwrap_or_default();
+            let args = eval::AgentArgs {
+                config,
+                constrain,
+                bundle,
+                timeout_s: timeout,
+                threads,
+                max_plan_tokens: max_tokens,
+            };
             let opts = eval::EvalOptions {
-                suite: suite.unwrap_or_default(),
-                agent: eval::AgentSpec::parse(&config, timeout)?,
+                agent: eval::AgentSpec::parse(&args, &suite)?,
+                suite,
                 orders: seeds,
                 sets,
                 limit,
@@ -350,6 +411,50 @@ fn run(cli: Cli) -> Result<ExitCode> {
             };
             let r = eval::run(&opts)?;
             println!("{}", eval::report::run_markdown(&r));
+        }
+        Command::Plan {
+            bundle,
+            domain,
+            problem,
+            banks,
+            constrain,
+            ablation,
+            without_book,
+            max_tokens,
+            max_actions,
+            feedback,
+            threads,
+        } => {
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let opts = runtime::RuntimeOptions {
+                banks,
+                constrain: constrain.parse()?,
+                ablation: ablation.parse()?,
+                without_book,
+                threads,
+                max_plan_tokens: max_tokens,
+                max_actions,
+                ..runtime::RuntimeOptions::default()
+            };
+            let mut rt = runtime::Runtime::open(&bundle, opts)?;
+            let out = rt.plan(0, &d, &p)?;
+            println!("{out}");
+            if feedback {
+                let r = rt.feedback(0, out.success())?;
+                println!(
+                    "feedback {}: {} procedures stored, {} already there, {} evicted (event {})",
+                    if out.success() {
+                        "success → M+"
+                    } else {
+                        "failure → M-"
+                    },
+                    r.stored,
+                    r.duplicates,
+                    r.evicted,
+                    r.seq
+                );
+            }
         }
         Command::Validate {
             domain,
@@ -420,4 +525,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The error and its causes, each said once: a message that already ends with its cause's
+/// text (a thiserror `{source}`) is not followed by it again.
+fn report(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
 }

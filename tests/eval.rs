@@ -5,10 +5,11 @@ use std::path::Path;
 use std::process::Command;
 
 use nesypr::eval::optimal::{OPTIMAL_FILE, Optimal};
-use nesypr::eval::suite::{SPLIT_FILE, VH_PROBLEMS, VhSplit, asset_paths};
+use nesypr::eval::suite::{SPLIT_FILE, VhSplit};
 use nesypr::eval::{Loop, RunResult};
 
-fn eval(out: &Path, args: &[&str]) -> RunResult {
+/// Runs `nesypr eval ARGS --out OUT` and reads back `OUT/SUITE/LABEL.json`.
+fn eval_as(out: &Path, label: &str, args: &[&str]) -> RunResult {
     let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
         .arg("eval")
         .args(args)
@@ -18,6 +19,13 @@ fn eval(out: &Path, args: &[&str]) -> RunResult {
         .expect("run nesypr");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let suite = args[args.iter().position(|&a| a == "--suite").unwrap() + 1];
+    let json = out.join(suite).join(format!("{label}.json"));
+    let text = std::fs::read_to_string(&json).unwrap_or_else(|e| panic!("{}: {e}", json.display()));
+    serde_json::from_str(&text).expect("results parse")
+}
+
+/// The same, with the label `--config` and `--drop` give.
+fn eval(out: &Path, args: &[&str]) -> RunResult {
     let config = args[args.iter().position(|&a| a == "--config").unwrap() + 1];
     let drop = args
         .iter()
@@ -28,9 +36,7 @@ fn eval(out: &Path, args: &[&str]) -> RunResult {
                 (args[i + 1].parse::<f64>().unwrap() * 100.0).round()
             )
         });
-    let json = out.join(suite).join(format!("{config}{drop}.json"));
-    let text = std::fs::read_to_string(&json).unwrap_or_else(|e| panic!("{}: {e}", json.display()));
-    serde_json::from_str(&text).expect("results parse")
+    eval_as(out, &format!("{config}{drop}"), args)
 }
 
 #[test]
@@ -59,15 +65,9 @@ fn planner_open_loop_smoke_with_continual_phases() {
     );
     let test = &r.sets[1];
     assert_eq!((test.tasks, test.of, test.streams.len()), (6, 389, 2));
-    // The two orders are different permutations of the test split.
-    let names = |k: usize| {
-        test.streams[k]
-            .records
-            .iter()
-            .map(|t| t.score.problem.clone())
-            .collect::<Vec<_>>()
-    };
-    assert_ne!(names(0), names(1));
+    // The file keeps order 0's per-task records, every order's metrics.
+    assert_eq!(test.streams[0].records.len(), 6);
+    assert!(test.streams[1].records.is_empty());
     // A complete planner on full observations solves every solvable task, optimally or close.
     assert_eq!(
         (test.csr.mean, test.cgc.mean, test.exe.mean),
@@ -197,18 +197,14 @@ fn bad_options_are_clear_errors() {
 #[test]
 fn committed_split_follows_its_rule() {
     let opt = Optimal::read(Path::new(OPTIMAL_FILE)).unwrap();
-    let mut types: Vec<String> = std::fs::read_dir(nesypr::assets::dir().join(VH_PROBLEMS))
+    let problems: Vec<(String, Option<usize>)> = nesypr::eval::run::virtualhome_problems()
         .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .into_iter()
+        .map(|p| {
+            let l = opt.length(&p).unwrap();
+            (p, l)
+        })
         .collect();
-    types.sort();
-    let mut problems = Vec::new();
-    for t in types {
-        for p in asset_paths(&format!("{VH_PROBLEMS}/{t}")).unwrap() {
-            let solvable = opt.length(&p).unwrap().is_some();
-            problems.push((p, solvable));
-        }
-    }
     assert_eq!(problems.len(), 338);
     let split = VhSplit::read(Path::new(SPLIT_FILE)).unwrap();
     assert_eq!(split, VhSplit::derive(&problems));
@@ -216,7 +212,7 @@ fn committed_split_follows_its_rule() {
         (split.train.len(), split.seen.len(), split.unseen.len()),
         (77, 112, 52)
     );
-    assert_eq!(split.unsolvable.len(), 8);
+    assert_eq!((split.unsolvable.len(), split.trivial.len()), (8, 32));
     let train_types: std::collections::HashSet<&str> = split
         .train
         .iter()
@@ -258,4 +254,43 @@ fn optimal_cache_agrees_with_the_planner_on_a_sample() {
             assert_eq!(opt.lengths[k], *v, "{k}");
         }
     }
+}
+
+#[test]
+fn nesypr_open_loop_smoke_on_the_minecraft_bundle() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = eval_as(
+        dir.path(),
+        "full-applicable",
+        &[
+            "--suite",
+            "minecraft",
+            "--config",
+            "full",
+            "--constrain",
+            "applicable",
+            "--seeds",
+            "1",
+            "--limit",
+            "2",
+            "--sets",
+            "test",
+            "--max-tokens",
+            "24",
+        ],
+    );
+    assert_eq!(r.config, "full-applicable");
+    let recs = &r.sets[0].streams[0].records;
+    assert_eq!(recs.len(), 2);
+    for t in recs {
+        // One inference per task: the domain prefix and the task in, a short plan out.
+        assert!(
+            t.tokens_in > 400 && t.tokens_out > 0 && t.tokens_out <= 24,
+            "{t:?}"
+        );
+        assert!(t.seconds > 0.0);
+        // Applicable decoding: every emitted action but a last cut one executes.
+        assert!(t.score.executable + 1 >= t.score.steps, "{t:?}");
+    }
+    assert!(dir.path().join("minecraft/full-applicable.md").is_file());
 }

@@ -15,9 +15,9 @@ pub mod suite;
 
 use std::path::PathBuf;
 
-pub use agent::{Agent, PlannerAgent, Proposal};
+pub use agent::{Agent, PlannerAgent, Proposal, RuntimeAgent};
 pub use metrics::{MeanStd, Metrics, PhaseMetrics, TaskRecord};
-pub use run::{AgentSpec, EvalOptions, RunResult, run};
+pub use run::{AgentArgs, AgentSpec, EvalOptions, RunResult, run};
 pub use suite::{Loop, SUITES, Suite, VhSplit};
 
 /// Everything that can stop an evaluation.

@@ -308,9 +308,21 @@ fn recorded(out: &Path) -> Result<Vec<RunResult>, EvalError> {
             .filter(|p| p.extension().is_some_and(|x| x == "json"))
             .collect();
         files.sort();
+        let mut these = Vec::new();
         for f in files {
-            runs.push(read_json::<RunResult>(&f)?);
+            these.push(read_json::<RunResult>(&f)?);
         }
+        // Each configuration, then its runs with facts removed.
+        these.sort_by(|a, b| {
+            let key = |r: &RunResult| {
+                (
+                    r.config.split("-drop").next().unwrap_or("").to_string(),
+                    (r.options.drop * 100.0).round() as u32,
+                )
+            };
+            key(a).cmp(&key(b))
+        });
+        runs.extend(these);
     }
     Ok(runs)
 }
@@ -507,7 +519,11 @@ fn budget_table(runs: &[&RunResult], fd: &FdFile) -> String {
         let mut hard = common.clone();
         hard.sort_by_key(|k| std::cmp::Reverse(rows[0].2[*k].2.unwrap_or(0)));
         hard.truncate(10);
-        for (title, probs) in [("all", &common), ("hardest (longest optimal plans)", &hard)] {
+        let mut views = vec![("all", &common)];
+        if common.len() > hard.len() {
+            views.push(("hardest (longest optimal plans)", &hard));
+        }
+        for (title, probs) in views {
             let _ = write!(
                 s,
                 "\nSuccess (%) within a time budget per problem, {set}, {title}: {} problems run by every agent and by Fast Downward in `{FD_FILE}`\n\n| agent |",

@@ -8,19 +8,33 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use super::agent::{Agent, PlannerAgent};
+use super::agent::{Agent, PlannerAgent, RuntimeAgent};
 use super::drive::{Episode, closed_loop, drop_facts, open_loop};
 use super::metrics::{self, MeanStd, Metrics, PhaseMetrics, TaskRecord};
 use super::optimal::{OPTIMAL_FILE, Optimal};
 use super::suite::{Loop, SPLIT_FILE, Suite, VhSplit};
 use super::{EvalError, report};
+use crate::decode::{Ablation, Mode};
 use crate::pddl::{Domain, GroundTask, Problem};
 use crate::planner;
+use crate::runtime::RuntimeOptions;
 
 /// Which agent to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(rename_all = "kebab-case")]
 pub enum AgentSpec {
+    /// NeSyPr's runtime on a bundle: an ablation of contrastive planning (`full` is the
+    /// paper's), a decoding constraint, optionally without the procedure-book or without
+    /// the memory module (the base LM).
+    Nesypr {
+        bundle: PathBuf,
+        ablation: String,
+        constrain: String,
+        without_book: bool,
+        without_memory: bool,
+        threads: usize,
+        max_plan_tokens: usize,
+    },
     /// The symbolic planner: satisficing (lazy GBFS, h_FF) or optimal (A*, LM-cut),
     /// within `timeout_s` per plan.
     Planner {
@@ -33,6 +47,25 @@ impl AgentSpec {
     /// The configuration's name in file names and tables.
     pub fn label(&self) -> String {
         match self {
+            AgentSpec::Nesypr {
+                ablation,
+                constrain,
+                without_book,
+                without_memory,
+                ..
+            } => {
+                let mut s = if *without_memory {
+                    "base".to_string()
+                } else if *without_book {
+                    "without-book".to_string()
+                } else {
+                    ablation.clone()
+                };
+                if constrain != "none" {
+                    s = format!("{s}-{constrain}");
+                }
+                s
+            }
             AgentSpec::Planner { optimal, timeout_s } => {
                 let mut s = String::from(if *optimal {
                     "planner-optimal"
@@ -47,8 +80,31 @@ impl AgentSpec {
         }
     }
 
-    fn build(&self) -> Result<Box<dyn Agent>, EvalError> {
+    fn build(&self, mode: Loop) -> Result<Box<dyn Agent>, EvalError> {
         match self {
+            AgentSpec::Nesypr {
+                bundle,
+                ablation,
+                constrain,
+                without_book,
+                without_memory,
+                threads,
+                max_plan_tokens,
+            } => {
+                let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
+                let opts = RuntimeOptions {
+                    ablation: ablation.parse::<Ablation>().map_err(|e| bad(&e))?,
+                    constrain: constrain.parse::<Mode>().map_err(|e| bad(&e))?,
+                    without_book: *without_book,
+                    without_memory: *without_memory,
+                    threads: *threads,
+                    max_plan_tokens: *max_plan_tokens,
+                    // The closed loop executes one action per observation.
+                    max_actions: (mode == Loop::Closed).then_some(1),
+                    ..RuntimeOptions::default()
+                };
+                Ok(Box::new(RuntimeAgent::open(bundle, opts)?))
+            }
             AgentSpec::Planner { optimal, timeout_s } => {
                 let cfg = if *optimal {
                     planner::Config::optimal()
@@ -166,7 +222,7 @@ pub fn run(opts: &EvalOptions) -> Result<RunResult, EvalError> {
     };
     let dir = crate::assets::dir();
     let domain = Domain::from_file(&dir.join(suite.domain)).map_err(EvalError::pddl)?;
-    let mut agent = opts.agent.build()?;
+    let mut agent = opts.agent.build(suite.mode)?;
     let sets: Vec<String> = if opts.sets.is_empty() {
         suite.sets.iter().map(|s| s.to_string()).collect()
     } else {
@@ -206,7 +262,12 @@ pub fn run(opts: &EvalOptions) -> Result<RunResult, EvalError> {
             streams.push(stream);
         }
         bar.finish_and_clear();
-        out.push(summarize(set, per, all.len(), streams, opts.phases));
+        let mut r = summarize(set, per, all.len(), streams, opts.phases);
+        // The file keeps order 0's per-task records; the other orders' metrics.
+        for s in r.streams.iter_mut().skip(1) {
+            s.records.clear();
+        }
+        out.push(r);
     }
     let config = opts.agent.label() + &drop_suffix(opts.drop);
     let result = RunResult {
@@ -358,70 +419,115 @@ impl Ctx<'_> {
     }
 }
 
+/// How `nesypr eval` names an agent.
+#[derive(Debug, Clone)]
+pub struct AgentArgs {
+    /// `--config`: an ablation name, `without-book`, `base`, `planner` or
+    /// `planner-optimal`.
+    pub config: String,
+    pub constrain: String,
+    /// The bundle folder (`None`: `models/<suite's bundle>`).
+    pub bundle: Option<PathBuf>,
+    pub timeout_s: Option<f64>,
+    pub threads: usize,
+    pub max_plan_tokens: usize,
+}
+
 impl AgentSpec {
-    /// The agent `--config NAME` names: `planner` or `planner-optimal` (with
-    /// `timeout_s`).
-    pub fn parse(name: &str, timeout_s: Option<f64>) -> Result<AgentSpec, EvalError> {
-        match name {
-            "planner" | "planner-optimal" => Ok(AgentSpec::Planner {
+    /// The agent `args` name for `suite`.
+    pub fn parse(args: &AgentArgs, suite: &str) -> Result<AgentSpec, EvalError> {
+        let name = args.config.as_str();
+        if name == "planner" || name == "planner-optimal" {
+            return Ok(AgentSpec::Planner {
                 optimal: name == "planner-optimal",
-                timeout_s,
-            }),
-            _ => Err(EvalError::Unknown {
-                what: "configuration",
-                name: name.into(),
-                known: "planner, planner-optimal".into(),
-            }),
+                timeout_s: args.timeout_s,
+            });
         }
+        let (ablation, without_book, without_memory) = match name {
+            "without-book" => ("without-cp", true, false),
+            "base" => ("without-cp", false, true),
+            a if Ablation::NAMES.contains(&a) => (a, false, false),
+            _ => {
+                return Err(EvalError::Unknown {
+                    what: "configuration",
+                    name: name.into(),
+                    known: format!(
+                        "{}, without-book, base, planner, planner-optimal",
+                        Ablation::NAMES.join(", ")
+                    ),
+                });
+            }
+        };
+        let bundle = match &args.bundle {
+            Some(b) => b.clone(),
+            None => Path::new("models").join(Suite::find(suite)?.bundle),
+        };
+        Ok(AgentSpec::Nesypr {
+            bundle,
+            ablation: ablation.into(),
+            constrain: args.constrain.clone(),
+            without_book,
+            without_memory,
+            threads: args.threads,
+            max_plan_tokens: args.max_plan_tokens,
+        })
     }
 }
 
-/// Recomputes the committed caches: every problem's optimal length (`eval/optimal.json`)
-/// and, from it, the VirtualHome split (`eval/splits/virtualhome.json`).
-pub fn refresh_cache() -> Result<(), EvalError> {
-    let mut folders: Vec<(&str, String)> = Vec::new();
-    for s in SUITES_PDDLGYM {
-        let (train, test) = super::suite::pddlgym_folders(s);
-        folders.push((s, train));
-        folders.push((s, test));
-    }
-    let mut opt = Optimal::default();
-    for (name, folder) in &folders {
-        let tasks = super::suite::asset_paths(folder)?;
-        let bar = report::progress(tasks.len() as u64, folder);
-        opt.compute(&format!("pddlgym/{name}.pddl"), &tasks, &mut |_, _| {
-            bar.inc(1)
-        })?;
+/// Recomputes the committed caches: every problem's optimal length (`eval/optimal.json`,
+/// when `lengths`; otherwise the committed one is read) and, from it, the VirtualHome
+/// split (`eval/splits/virtualhome.json`).
+pub fn refresh_cache(lengths: bool) -> Result<(), EvalError> {
+    let vh = virtualhome_problems()?;
+    let opt = if lengths {
+        let mut opt = Optimal::default();
+        for name in SUITES_PDDLGYM {
+            let (train, test) = super::suite::pddlgym_folders(name);
+            for folder in [train, test] {
+                let tasks = super::suite::asset_paths(&folder)?;
+                let bar = report::progress(tasks.len() as u64, &folder);
+                opt.compute(&format!("pddlgym/{name}.pddl"), &tasks, &mut |_, _| {
+                    bar.inc(1)
+                })?;
+                bar.finish_and_clear();
+            }
+        }
+        let bar = report::progress(vh.len() as u64, "virtualhome");
+        opt.compute(super::suite::VH_DOMAIN, &vh, &mut |_, _| bar.inc(1))?;
         bar.finish_and_clear();
-    }
-    let mut vh = Vec::new();
-    let types = std::fs::read_dir(crate::assets::dir().join(super::suite::VH_PROBLEMS)).map_err(
-        |source| EvalError::Io {
-            path: super::suite::VH_PROBLEMS.into(),
-            source,
-        },
-    )?;
-    let mut types: Vec<String> = types
+        opt.write(Path::new(OPTIMAL_FILE))?;
+        opt
+    } else {
+        Optimal::read(Path::new(OPTIMAL_FILE))?
+    };
+    let problems: Vec<(String, Option<usize>)> = vh
+        .iter()
+        .map(|t| Ok((t.clone(), opt.length(t)?)))
+        .collect::<Result<_, EvalError>>()?;
+    report::write_json(Path::new(SPLIT_FILE), &VhSplit::derive(&problems))
+}
+
+/// Every VirtualHome problem, by task type then name.
+pub fn virtualhome_problems() -> Result<Vec<String>, EvalError> {
+    let root = crate::assets::dir().join(super::suite::VH_PROBLEMS);
+    let rd = std::fs::read_dir(&root).map_err(|source| EvalError::Io {
+        path: root.clone(),
+        source,
+    })?;
+    let mut types: Vec<String> = rd
         .filter_map(|e| e.ok())
         .filter(|e| e.path().is_dir())
         .map(|e| e.file_name().to_string_lossy().to_string())
         .collect();
     types.sort();
+    let mut vh = Vec::new();
     for t in &types {
         vh.extend(super::suite::asset_paths(&format!(
             "{}/{t}",
             super::suite::VH_PROBLEMS
         ))?);
     }
-    let bar = report::progress(vh.len() as u64, "virtualhome");
-    opt.compute(super::suite::VH_DOMAIN, &vh, &mut |_, _| bar.inc(1))?;
-    bar.finish_and_clear();
-    opt.write(Path::new(OPTIMAL_FILE))?;
-    let problems: Vec<(String, bool)> = vh
-        .iter()
-        .map(|t| Ok((t.clone(), opt.length(t)?.is_some())))
-        .collect::<Result<_, EvalError>>()?;
-    report::write_json(Path::new(SPLIT_FILE), &VhSplit::derive(&problems))
+    Ok(vh)
 }
 
 const SUITES_PDDLGYM: [&str; 3] = ["minecraft", "rearrangement", "glibrearrangement"];

@@ -203,15 +203,14 @@ fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
 }
 
 /// Task types held out as unseen: entirely new tasks, at least one in every behaviour and
-/// environment group, 52 solvable problems in all.
-const UNSEEN: [&str; 7] = [
+/// environment group, 52 solvable non-trivial problems in all.
+const UNSEEN: [&str; 6] = [
     "Listen_to_music",
     "Browse_internet",
     "Wash_teeth",
     "Go_to_toilet",
-    "Wash_dishes_by_hand",
+    "Wash_dishes_with_dishwasher",
     "Make_coffee",
-    "Cook_some_food",
 ];
 
 /// Behaviour groups: the paper's task kinds (App. B, "Examples of tasks").
@@ -331,34 +330,39 @@ pub struct VhSplit {
     /// Solvable problems of seen task types in no set (the paper uses 241 of 338).
     pub left_out: Vec<String>,
     pub unsolvable: Vec<String>,
+    /// Problems whose goal holds in the initial state (an empty goal): no task at all.
+    pub trivial: Vec<String>,
 }
 
 /// Where the split is committed, relative to the repository root.
 pub const SPLIT_FILE: &str = "eval/splits/virtualhome.json";
 
 impl VhSplit {
-    /// The split from every VirtualHome problem (asset-relative path, solvable): the
-    /// unseen task types' solvable problems are the unseen set; the other types' solvable
-    /// problems are shuffled per type (seed 0), 189 of the 278 are apportioned to the types
-    /// by largest remainder, and each type's share is cut into train then seen, again by
-    /// largest remainder (77 train, 112 seen in all); the rest is left out.
-    pub fn derive(problems: &[(String, bool)]) -> VhSplit {
+    /// The split from every VirtualHome problem (asset-relative path, optimal length;
+    /// `None`: unsolvable, 0: trivial, both left out): the unseen task types' problems are
+    /// the unseen set; the other types' problems are shuffled per type (seed 0), 189 of
+    /// them are apportioned to the types by largest remainder, and each type's share is cut
+    /// into train then seen, again by largest remainder (77 train, 112 seen in all); the
+    /// rest is left out.
+    pub fn derive(problems: &[(String, Option<usize>)]) -> VhSplit {
         let mut by_type: BTreeMap<&str, Vec<String>> = BTreeMap::new();
         let mut s = VhSplit {
-            rule: "VhSplit::derive (src/eval/suite.rs): unseen = all solvable problems of \
-                   unseen_types; per other type, solvable problems shuffled (seed 0), 189 \
-                   apportioned over types by largest remainder, each type's share cut into \
-                   train (77 in all) then seen (112)"
+            rule: "VhSplit::derive (src/eval/suite.rs): unsolvable and trivial (empty goal) \
+                   problems left out; unseen = all other problems of unseen_types; per other \
+                   type, problems shuffled (seed 0), 189 apportioned over types by largest \
+                   remainder, each type's share cut into train (77 in all) then seen (112)"
                 .into(),
             unseen_types: UNSEEN.map(String::from).to_vec(),
             behavior_groups: groups(&BEHAVIOR),
             environment_groups: groups(&ENVIRONMENT),
             ..VhSplit::default()
         };
-        for (path, solvable) in problems {
+        for (path, optimal) in problems {
             let ty = task_type(path);
-            if !solvable {
+            if optimal.is_none() {
                 s.unsolvable.push(path.clone());
+            } else if *optimal == Some(0) {
+                s.trivial.push(path.clone());
             } else if UNSEEN.contains(&ty) {
                 s.unseen.push(path.clone());
             } else {
@@ -490,10 +494,10 @@ mod tests {
 
     #[test]
     fn virtualhome_orders_rotate_the_groups() {
-        let problems: Vec<(String, bool)> = BEHAVIOR
+        let problems: Vec<(String, Option<usize>)> = BEHAVIOR
             .iter()
             .flat_map(|(_, ts)| ts.iter())
-            .flat_map(|t| (0..6).map(move |i| (format!("vh/{t}/{i}_1.pddl"), true)))
+            .flat_map(|t| (0..6).map(move |i| (format!("vh/{t}/{i}_1.pddl"), Some(3))))
             .collect();
         let split = VhSplit::derive(&problems);
         let suite = Suite::find("virtualhome-behavior").unwrap();
