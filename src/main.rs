@@ -89,7 +89,7 @@ enum Command {
     Eval {
         /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
         /// virtualhome-environment.
-        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split"])]
+        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split", "summary"])]
         suite: Option<String>,
         /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
         /// follow-minus, without-book, base (no memory module), planner or planner-optimal.
@@ -140,6 +140,9 @@ enum Command {
         /// exit.
         #[arg(long)]
         refresh_split: bool,
+        /// Only rebuild eval/results/README.md and the plots from the recorded runs.
+        #[arg(long)]
+        summary: bool,
     },
     /// A whole plan for a task in one inference, with contrastive planning against the
     /// procedure banks; prints the plan, its validation and the latency split.
@@ -382,7 +385,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             out,
             refresh_cache,
             refresh_split,
+            summary,
         } => {
+            if summary {
+                eval::report::summary(&out)?;
+                return Ok(ExitCode::SUCCESS);
+            }
             if refresh_cache || refresh_split {
                 eval::run::refresh_cache(refresh_cache)?;
                 return Ok(ExitCode::SUCCESS);

@@ -141,6 +141,14 @@ fn incomplete_observations_break_the_planner() {
         half.sets[0].csr.mean < 100.0,
         "half the facts gone, yet every plan worked"
     );
+    // `--summary` rebuilds the page from the recorded runs alone.
+    std::fs::remove_file(dir.path().join("README.md")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--summary", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let md = std::fs::read_to_string(dir.path().join("README.md")).unwrap();
     assert!(
         md.contains("| planner | test | 100.0 ± 0.0 (20 tasks) |"),

@@ -526,7 +526,10 @@ fn budget_table(runs: &[&RunResult], fd: &FdFile) -> String {
         for (title, probs) in views {
             let _ = write!(
                 s,
-                "\nSuccess (%) within a time budget per problem, {set}, {title}: {} problems run by every agent and by Fast Downward in `{FD_FILE}`\n\n| agent |",
+                "\nSuccess (%) within a time budget per problem, {set}, {title}: {} problems run by every agent and by Fast Downward in `{FD_FILE}`. \
+                 A task counts when it succeeded within the budget. Ours: time per task inside the process, on the run's machine and load \
+                 (planner: grounding and search; NeSyPr: the runtime's latency, grounding, prefill, reconstruction and decoding); \
+                 Fast Downward: the whole process, as recorded.\n\n| agent |",
                 probs.len()
             );
             for b in BUDGETS {
