@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{pddl, runtime, train};
+use nesypr::{eval, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -83,6 +83,67 @@ enum Command {
         verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+    },
+    /// Continual evaluation on a suite (the paper's experiments): seeded orders, binary
+    /// feedback only; writes eval/results/SUITE/CONFIG.{json,md} and rebuilds the summary
+    /// (eval/results/README.md) with the paper's numbers and the CSR plots.
+    Eval {
+        /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
+        /// virtualhome-environment.
+        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split", "summary"])]
+        suite: Option<String>,
+        /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
+        /// follow-minus, without-book, base (no memory module), planner or planner-optimal.
+        #[arg(long, default_value = "full")]
+        config: String,
+        /// The runtime's decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// The bundle folder (default: models/ and the suite's domain).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Tokens a plan may have.
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
+        #[arg(long)]
+        seeds: Option<usize>,
+        /// Task sets, comma-separated (default: all of the suite's).
+        #[arg(long, value_delimiter = ',')]
+        sets: Vec<String>,
+        /// The first N tasks of each order only.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Fraction of the observation's facts removed (seeded), open loop.
+        #[arg(long, default_value_t = 0.0)]
+        drop: f64,
+        /// Phases of the CSR curve and the continual analysis.
+        #[arg(long, default_value_t = 15)]
+        phases: usize,
+        /// Re-evaluate the tasks met so far after every phase (FWT, BWT, FR, RR).
+        #[arg(long)]
+        continual: bool,
+        /// Closed-loop step budget.
+        #[arg(long, default_value_t = 30)]
+        step_budget: usize,
+        /// The planner's time limit per plan, seconds.
+        #[arg(long)]
+        timeout: Option<f64>,
+        #[arg(long, default_value = "eval/results")]
+        out: PathBuf,
+        /// Recompute eval/optimal.json (A*, LM-cut on every problem) and the VirtualHome
+        /// split from it, then exit.
+        #[arg(long)]
+        refresh_cache: bool,
+        /// Re-derive only the VirtualHome split from the committed eval/optimal.json, then
+        /// exit.
+        #[arg(long)]
+        refresh_split: bool,
+        /// Only rebuild eval/results/README.md and the plots from the recorded runs.
+        #[arg(long)]
+        summary: bool,
     },
     /// A whole plan for a task in one inference, with contrastive planning against the
     /// procedure banks; prints the plan, its validation and the latency split.
@@ -285,6 +346,59 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     s.exe()
                 );
             }
+        }
+        Command::Eval {
+            suite,
+            config,
+            constrain,
+            bundle,
+            max_tokens,
+            threads,
+            seeds,
+            sets,
+            limit,
+            drop,
+            phases,
+            continual,
+            step_budget,
+            timeout,
+            out,
+            refresh_cache,
+            refresh_split,
+            summary,
+        } => {
+            if summary {
+                eval::report::summary(&out)?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            if refresh_cache || refresh_split {
+                eval::run::refresh_cache(refresh_cache)?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            let suite = suite.unwrap_or_default();
+            let args = eval::AgentArgs {
+                config,
+                constrain,
+                bundle,
+                timeout_s: timeout,
+                threads,
+                max_plan_tokens: max_tokens,
+            };
+            let opts = eval::EvalOptions {
+                agent: eval::AgentSpec::parse(&args, &suite)?,
+                suite,
+                orders: seeds,
+                sets,
+                limit,
+                drop,
+                phases,
+                continual,
+                step_budget,
+                out,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            let r = eval::run(&opts)?;
+            println!("{}", eval::report::run_markdown(&r));
         }
         Command::Plan {
             bundle,

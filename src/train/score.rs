@@ -14,7 +14,7 @@ use crate::runtime::{PlanOutcome, Runtime, RuntimeOptions, check_plan};
 use super::{TrainConfig, TrainError, problem_files};
 
 /// One problem's outcome.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ProblemScore {
     pub problem: String,
     pub success: bool,
