@@ -25,7 +25,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 ASSETS = Path(os.environ.get("NESYPR_ASSETS", ROOT / "assets"))
-NESYPR = ROOT / "target" / "release" / "nesypr"
+# run.sh copies the fresh build here, so that a rebuild during a run cannot swap the binary.
+NESYPR = Path(sys.prefix) / "nesypr"
 FD = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / \
     "site-packages" / "up_fast_downward" / "downward" / "fast-downward.py"
 TIMEOUT = 120
@@ -109,15 +110,17 @@ def main():
     ap.add_argument("--every", type=int, default=1, help="take every k-th problem of a suite")
     ap.add_argument("--suites", nargs="*", default=[],
                     help="minecraft rearrangement glibrearrangement virtualhome (default: all)")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the recorded rows of the suites not run (a run in several parts)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite planner.md from the recorded planner.json")
     a = ap.parse_args()
     out = ROOT / "bench" / "results"
     if a.render:
         d = json.loads((out / "planner.json").read_text())
-        (out / "planner.md").write_text(markdown(d["meta"], d["problems"]))
+        (out / "planner.md").write_text(markdown(runs_of(d["meta"]), d["problems"]))
         return
-    meta = {
+    run = {
         "machine": machine(),
         "commit": git("rev-parse", "HEAD") + (" (dirty)" if git("status", "--porcelain", "--untracked-files=no") else ""),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -126,8 +129,17 @@ def main():
         "every": a.every,
         "command": "bench/planner/run.sh " + " ".join(sys.argv[1:]),
     }
+    chosen = suites(a.suites)
+    run["suites"] = [s for s, _, _ in chosen]
+    runs, kept = [], []
+    if a.merge and (out / "planner.json").exists():
+        d = json.loads((out / "planner.json").read_text())
+        kept = [r for r in d["problems"] if r["suite"] not in run["suites"]]
+        runs = [r for r in runs_of(d["meta"]) if set(r["suites"]) - set(run["suites"])]
+    runs.append(run)
     rows = []
-    for suite, domain, probs in suites(a.suites):
+    out.mkdir(parents=True, exist_ok=True)
+    for suite, domain, probs in chosen:
         for prob in probs[::a.every]:
             name = f"{suite}/{prob.name}" if suite != "virtualhome" else \
                 f"virtualhome/{prob.parent.name}/{prob.name}"
@@ -143,25 +155,36 @@ def main():
             r["ours_optimal"] = run_ours(domain, prob, ["--optimal"])
             rows.append(r)
             print(f"{name}: FD lama {r['fd_lama']['wall_s']:.2f}s ours {r['ours_gbfs']['wall_s']*1e3:.1f}ms"
-                  f" | opt FD {fmt_len(fd_opt['length'])} ours {fmt_len(r['ours_optimal']['length'])}",
+                  f" | opt FD {fmt_len(fd_opt['length'])} {fd_opt['wall_s']:.2f}s"
+                  f" ours {fmt_len(r['ours_optimal']['length'])} {r['ours_optimal']['wall_s']:.2f}s",
                   flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "planner.json").write_text(json.dumps({"meta": meta, "problems": rows}, indent=1))
-    (out / "planner.md").write_text(markdown(meta, rows))
+            # Written after every problem, so that an interrupted run keeps what it measured.
+            order = {s: i for i, (s, _, _) in enumerate(suites([]))}
+            all_rows = sorted(kept + rows, key=lambda r: order[r["suite"]])
+            (out / "planner.json").write_text(json.dumps({"meta": {"runs": runs}, "problems": all_rows}, indent=1))
+            (out / "planner.md").write_text(markdown(runs, all_rows))
 
 
-def markdown(meta, rows):
-    lines = ["# Planner benchmark: nesypr solve vs Fast Downward", "",
-             f"- machine: {meta['machine']}", f"- commit: {meta['commit']}",
-             f"- date: {meta['date']}", f"- load average at start: {meta['load_average_at_start']}",
-             f"- baseline: {meta['fast_downward']}", f"- command: `{meta['command']}`",
-             f"- problems: one in every {meta['every']} of each suite (sorted by name)", "",
-             "Wall time is per subprocess, process start included; CPU is the child's user+sys.",
-             "Satisficing: FD `--alias lama-first` vs `nesypr solve` (lazy GBFS, h_FF, preferred",
-             "operators). Optimal: FD `astar(lmcut())` (`astar(blind())` on VirtualHome, where FD's",
-             "LM-cut refuses conditional effects) vs `nesypr solve --optimal` (A*, LM-cut).", "",
-             "| suite | problems | FD lama wall s | ours wall s | ratio | CPU FD / ours s | ours slower than FD | FD opt wall s | ours opt wall s | optimal lengths equal / FD finished |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+def runs_of(meta):
+    """The runs a results file was measured in (one, without `runs`, in older files)."""
+    if "runs" in meta:
+        return meta["runs"]
+    return [dict(meta, suites=["(all)"])]
+
+
+def markdown(runs, rows):
+    lines = ["# Planner benchmark: nesypr solve vs Fast Downward", ""]
+    for run in runs:
+        lines += [f"- suites {', '.join(run['suites'])}: commit {run['commit']}, {run['date']}, "
+                  f"load average at start {[round(x, 2) for x in run['load_average_at_start']]}, "
+                  f"one problem in every {run['every']}, `{run['command']}`"]
+    lines += [f"- machine: {runs[0]['machine']}", f"- baseline: {runs[0]['fast_downward']}", "",
+              "Wall time is per subprocess, process start included; CPU is the child's user+sys.",
+              "Satisficing: FD `--alias lama-first` vs `nesypr solve` (lazy GBFS, h_FF, preferred",
+              "operators). Optimal: FD `astar(lmcut())` (`astar(blind())` on VirtualHome, where FD's",
+              "LM-cut refuses conditional effects) vs `nesypr solve --optimal` (A*, LM-cut).", "",
+              "| suite | problems | FD lama wall s | ours wall s | ratio | CPU FD / ours s | ours slower than FD | FD opt wall s | ours opt wall s | ours opt slower than FD opt | optimal lengths equal / FD finished |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     suites = []
     for r in rows:
         if r["suite"] not in suites:
@@ -183,10 +206,11 @@ def markdown(meta, rows):
         slower = sum(1 for r in rs if r["ours_gbfs"]["wall_s"] > r["fd_lama"]["wall_s"])
         fdo = sum(r["fd_optimal"]["wall_s"] for r in rs)
         uso = sum(r["ours_optimal"]["wall_s"] for r in rs)
+        oslower = sum(1 for r in rs if r["ours_optimal"]["wall_s"] > r["fd_optimal"]["wall_s"])
         eq = sum(1 for r in rs if fd_finished(r) and not differ(r))
         done = sum(1 for r in rs if fd_finished(r))
         lines.append(f"| {s} | {len(rs)} | {fd:.2f} | {us:.3f} | {fd / max(us, 1e-9):.0f}x | "
-                     f"{fdc:.2f} / {usc:.3f} | {slower} | {fdo:.2f} | {uso:.3f} | {eq} / {done} |")
+                     f"{fdc:.2f} / {usc:.3f} | {slower} | {fdo:.2f} | {uso:.3f} | {oslower} | {eq} / {done} |")
     lines += ["", "Our optimal plan lengths equal Fast Downward's on every problem where Fast Downward "
               "finished: " + ("**yes**." if all_equal else "**no** (see the rows marked ✗)."),
               "Unsolvable problems (no plan; `-` lengths) count as equal when both planners say so.",

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Fast Downward (PyPI up-fast-downward==1.0.0, a benchmark baseline, never a runtime
 # dependency) against `nesypr solve` on the asset suites. Writes bench/results/planner.json
-# and bench/results/planner.md. Arguments go to run.py (e.g. `--every 5`, `--suites minecraft`).
+# and bench/results/planner.md. Arguments go to run.py (e.g. `--every 5`, `--suites minecraft`,
+# `--merge` to keep the recorded rows of the other suites).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV=bench/.venv-fd
@@ -10,4 +11,5 @@ if ! "$VENV/bin/python" -c "import up_fast_downward" 2>/dev/null; then
     "$VENV/bin/pip" install --quiet "up-fast-downward==1.0.0"
 fi
 cargo build --release --bin nesypr
+cp target/release/nesypr "$VENV/nesypr"
 exec "$VENV/bin/python" bench/planner/run.py "$@"
