@@ -117,12 +117,13 @@ fn every_problem_is_solved_or_proven_unsolvable() {
 }
 
 /// A* with LM-cut and A* with h_max must find plans of the same (optimal) length, never
-/// longer than the greedy plan; on every 10th PDDLGym problem and every 30th VirtualHome
-/// problem. h_max gets 5 s a problem (on VirtualHome's Browse_internet/384_1 it needs
-/// minutes); bench/planner compares the optimal lengths with Fast Downward's.
+/// longer than the greedy plan, and so must A* with LM-cut on the whole task (no
+/// relevance pruning); on every 10th PDDLGym problem and every 30th VirtualHome problem.
+/// h_max and the unpruned search get 5 s a problem (on VirtualHome's Browse_internet/384_1
+/// h_max needs minutes); bench/planner compares the optimal lengths with Fast Downward's.
 #[test]
 fn optimal_lengths_agree_across_admissible_heuristics() {
-    let mut compared = 0;
+    let (mut compared, mut unpruned) = (0, 0);
     for (domain, problems) in suites() {
         let d = Domain::from_file(&domain).expect("domain parses");
         let step = if d.name == "virtualhome" { 30 } else { 10 };
@@ -151,9 +152,25 @@ fn optimal_lengths_agree_across_admissible_heuristics() {
             // LM-cut dominates h_max: its bound at the root is at least h_max's.
             assert!(lmcut.stats.initial_h >= hmax.stats.initial_h, "{name}");
             compared += 1;
+            let whole_cfg = Config {
+                prune_irrelevant: false,
+                timeout: Some(Duration::from_secs(5)),
+                ..Config::optimal()
+            };
+            let whole = planner::search(&task, &whole_cfg).expect("search runs");
+            if whole.status == Status::Solved {
+                assert_eq!(whole.stats.relevant_operators, task.operators.len());
+                assert_eq!(
+                    n,
+                    check(&task, &whole, name),
+                    "{name}: pruning kept optimality"
+                );
+                unpruned += 1;
+            }
         }
     }
     assert!(compared >= 90, "{compared}");
+    assert!(unpruned >= 90, "{unpruned}");
 }
 
 fn minecraft(problem: &str) -> (Domain, PathBuf) {

@@ -12,6 +12,7 @@ Writes bench/results/planner.json and bench/results/planner.md.
 
 import argparse
 import datetime
+import fcntl
 import json
 import os
 import platform
@@ -111,7 +112,8 @@ def main():
     ap.add_argument("--suites", nargs="*", default=[],
                     help="minecraft rearrangement glibrearrangement virtualhome (default: all)")
     ap.add_argument("--merge", action="store_true",
-                    help="keep the recorded rows of the suites not run (a run in several parts)")
+                    help="keep the recorded rows of the suites not run (a run in parts, which "
+                         "may run at the same time: each write merges under a lock)")
     ap.add_argument("--render", action="store_true",
                     help="only rewrite planner.md from the recorded planner.json")
     a = ap.parse_args()
@@ -131,19 +133,14 @@ def main():
     }
     chosen = suites(a.suites)
     run["suites"] = [s for s, _, _ in chosen]
-    runs, kept = [], []
-    if a.merge and (out / "planner.json").exists():
-        d = json.loads((out / "planner.json").read_text())
-        kept = [r for r in d["problems"] if r["suite"] not in run["suites"]]
-        runs = [r for r in runs_of(d["meta"]) if set(r["suites"]) - set(run["suites"])]
-    runs.append(run)
+    run["id"] = f"{run['date']} {'+'.join(run['suites'])}"
     rows = []
     out.mkdir(parents=True, exist_ok=True)
     for suite, domain, probs in chosen:
         for prob in probs[::a.every]:
             name = f"{suite}/{prob.name}" if suite != "virtualhome" else \
                 f"virtualhome/{prob.parent.name}/{prob.name}"
-            r = {"suite": suite, "problem": name}
+            r = {"suite": suite, "problem": name, "run": run["id"]}
             r["fd_lama"] = run_fd(domain, prob, ["--alias", "lama-first"])
             r["ours_gbfs"] = run_ours(domain, prob, [])
             fd_opt = run_fd(domain, prob, ["--search", "astar(lmcut())"])
@@ -159,17 +156,37 @@ def main():
                   f" ours {fmt_len(r['ours_optimal']['length'])} {r['ours_optimal']['wall_s']:.2f}s",
                   flush=True)
             # Written after every problem, so that an interrupted run keeps what it measured.
-            order = {s: i for i, (s, _, _) in enumerate(suites([]))}
-            all_rows = sorted(kept + rows, key=lambda r: order[r["suite"]])
-            (out / "planner.json").write_text(json.dumps({"meta": {"runs": runs}, "problems": all_rows}, indent=1))
-            (out / "planner.md").write_text(markdown(runs, all_rows))
+            save(out, run, rows, a.merge)
+
+
+def save(out, run, rows, merge):
+    """Writes planner.json and planner.md: `rows` of `run`, with (under `merge`) the rows
+    of the other suites as recorded, read again under a lock so parts can run at once."""
+    with open(Path(sys.prefix) / "planner-results.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        kept, runs = [], []
+        if merge and (out / "planner.json").exists():
+            d = json.loads((out / "planner.json").read_text())
+            kept = [r for r in d["problems"] if r["suite"] not in run["suites"]]
+            used = {r.get("run", LEGACY) for r in kept}
+            runs = [r for r in runs_of(d["meta"]) if r["id"] in used]
+        runs.append(run)
+        order = {s: i for i, (s, _, _) in enumerate(suites([]))}
+        all_rows = sorted(kept + rows, key=lambda r: order[r["suite"]])
+        tmp = out / "planner.json.tmp"
+        tmp.write_text(json.dumps({"meta": {"runs": runs}, "problems": all_rows}, indent=1))
+        tmp.replace(out / "planner.json")
+        (out / "planner.md").write_text(markdown(runs, all_rows))
+
+
+LEGACY = "legacy"
 
 
 def runs_of(meta):
     """The runs a results file was measured in (one, without `runs`, in older files)."""
     if "runs" in meta:
         return meta["runs"]
-    return [dict(meta, suites=["(all)"])]
+    return [dict(meta, suites=["(all)"], id=LEGACY)]
 
 
 def markdown(runs, rows):

@@ -15,10 +15,17 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use super::relaxed::{NO_OP, RelaxedTask};
+use super::relevance::Relevance;
 use crate::pddl::{GroundTask, State};
 
 /// An unreached fact or an unfinished sum.
 const INF: u32 = u32::MAX;
+
+/// A heap key ordered by cost, then by fact.
+#[inline]
+fn key(cost: u32, fact: u32) -> Reverse<u64> {
+    Reverse((cost as u64) << 32 | fact as u64)
+}
 
 /// A state evaluator. `preferred` is cleared and receives the preferred operators (by
 /// index, ascending) when the heuristic computes them.
@@ -58,15 +65,17 @@ impl std::str::FromStr for HeuristicKind {
 }
 
 impl HeuristicKind {
-    /// A fresh evaluator for `task` (compiles its relaxation once).
-    pub fn build(self, task: &GroundTask) -> Box<dyn Heuristic> {
+    /// A fresh evaluator for `task` restricted to the operators `rel` keeps (compiles its
+    /// relaxation once).
+    pub fn build(self, task: &GroundTask, rel: &Relevance) -> Box<dyn Heuristic> {
+        let relaxed = || RelaxedTask::new(task, rel.mask());
         match self {
             HeuristicKind::Blind => Box::new(Blind {
                 min_cost: task.operators.iter().map(|o| o.cost).min().unwrap_or(0),
             }),
-            HeuristicKind::Hmax => Box::new(Hmax(Exploration::new(RelaxedTask::new(task)))),
-            HeuristicKind::Ff => Box::new(Ff::new(RelaxedTask::new(task))),
-            HeuristicKind::LmCut => Box::new(LmCut::new(RelaxedTask::new(task))),
+            HeuristicKind::Hmax => Box::new(Hmax(Exploration::new(relaxed()))),
+            HeuristicKind::Ff => Box::new(Ff::new(relaxed())),
+            HeuristicKind::LmCut => Box::new(LmCut::new(relaxed())),
         }
     }
 }
@@ -99,7 +108,8 @@ struct Exploration {
     value: Vec<u32>,
     /// h_max: the precondition that set `value` (the piece's supporter in LM-cut).
     last_pre: Vec<u32>,
-    heap: BinaryHeap<Reverse<(u32, u32)>>,
+    /// (cost << 32 | fact), smallest first: one integer compare per heap step.
+    heap: BinaryHeap<Reverse<u64>>,
     /// The facts that hold in the evaluated state (task facts, negated facts, `TRUE`).
     seeds: Vec<u32>,
     /// `seed_mark[f] == epoch` iff `f` is in `seeds`.
@@ -151,9 +161,10 @@ impl Exploration {
         for &f in &self.seeds {
             self.cost[f as usize] = 0;
             self.seed_mark[f as usize] = self.epoch;
-            self.heap.push(Reverse((0, f)));
+            self.heap.push(key(0, f));
         }
-        while let Some(Reverse((c, f))) = self.heap.pop() {
+        while let Some(Reverse(k)) = self.heap.pop() {
+            let (c, f) = ((k >> 32) as u32, k as u32);
             if c > self.cost[f as usize] {
                 continue;
             }
@@ -178,7 +189,61 @@ impl Exploration {
                     if nc < self.cost[a as usize] {
                         self.cost[a as usize] = nc;
                         self.supporter[a as usize] = p as u32;
-                        self.heap.push(Reverse((nc, a)));
+                        self.heap.push(key(nc, a));
+                    }
+                }
+            }
+        }
+    }
+
+    /// After an h_max `run` (not additive, not stopped at the goal), brings the costs and
+    /// the supporters up to date once the operators `ops` got cheaper under `costs`,
+    /// touching only what their pieces reach (Fast Downward's incremental LM-cut
+    /// exploration): costs only fall, so every reached piece stays reached. `supporter`
+    /// is not kept up to date (LM-cut does not read it).
+    fn lower(&mut self, ops: &[u32], costs: &[u32]) {
+        self.heap.clear();
+        for &op in ops {
+            for p in self.rt.pieces_of(op) {
+                if self.unmet[p] != 0 {
+                    continue;
+                }
+                let nc = self.value[p].saturating_add(costs[op as usize]);
+                for &a in self.rt.add(p) {
+                    if nc < self.cost[a as usize] {
+                        self.cost[a as usize] = nc;
+                        self.heap.push(key(nc, a));
+                    }
+                }
+            }
+        }
+        while let Some(Reverse(k)) = self.heap.pop() {
+            let (c, f) = ((k >> 32) as u32, k as u32);
+            if c > self.cost[f as usize] {
+                continue;
+            }
+            for &p in self.rt.pre_of(f) {
+                let p = p as usize;
+                if self.unmet[p] != 0 || self.last_pre[p] != f || self.value[p] <= c {
+                    continue;
+                }
+                // The costliest precondition got cheaper: the new costliest one supports p.
+                let (mut v, mut arg) = (0, f);
+                for &q in self.rt.pre(p) {
+                    if self.cost[q as usize] > v {
+                        (v, arg) = (self.cost[q as usize], q);
+                    }
+                }
+                self.last_pre[p] = arg;
+                if v == self.value[p] {
+                    continue;
+                }
+                self.value[p] = v;
+                let nc = v.saturating_add(self.rt.piece_cost(p, costs));
+                for &a in self.rt.add(p) {
+                    if nc < self.cost[a as usize] {
+                        self.cost[a as usize] = nc;
+                        self.heap.push(key(nc, a));
                     }
                 }
             }
@@ -279,6 +344,8 @@ pub struct LmCut {
     epoch: u32,
     stack: Vec<u32>,
     cut: Vec<u32>,
+    /// The operators a cut made cheaper.
+    lowered: Vec<u32>,
 }
 
 impl LmCut {
@@ -293,6 +360,7 @@ impl LmCut {
             epoch: 0,
             stack: vec![],
             cut: vec![],
+            lowered: vec![],
             ex: Exploration::new(rt),
         }
     }
@@ -349,6 +417,34 @@ impl LmCut {
     }
 }
 
+impl LmCut {
+    /// One round after an h_max exploration: a cut, its cheapest cost `m` added to the
+    /// bound, `m` taken off the cost of its operators, h_max brought up to date. Returns
+    /// `m` (0 only if no cut was found, which a finite goal cost rules out).
+    fn round(&mut self) -> u32 {
+        self.find_cut();
+        let rt = &self.ex.rt;
+        let costs = &self.remaining;
+        let cheapest = self.cut.iter().map(|&p| rt.piece_cost(p as usize, costs));
+        let m = cheapest.min().unwrap_or(0);
+        if m == 0 {
+            return 0;
+        }
+        let e = self.epoch;
+        self.lowered.clear();
+        for &p in &self.cut {
+            let op = self.ex.rt.pieces[p as usize].op;
+            if self.op_mark[op as usize] != e {
+                self.op_mark[op as usize] = e;
+                self.remaining[op as usize] -= m;
+                self.lowered.push(op);
+            }
+        }
+        self.ex.lower(&self.lowered, &self.remaining);
+        m
+    }
+}
+
 impl Heuristic for LmCut {
     fn evaluate(&mut self, _: &GroundTask, s: &State, preferred: &mut Vec<u32>) -> Option<u32> {
         preferred.clear();
@@ -357,27 +453,10 @@ impl Heuristic for LmCut {
         self.ex.goal_cost()?;
         let mut h = 0u32;
         while self.ex.cost[self.ex.rt.goal as usize] > 0 {
-            self.find_cut();
-            let m = self
-                .cut
-                .iter()
-                .map(|&p| self.ex.rt.piece_cost(p as usize, &self.remaining))
-                .min()
-                .unwrap_or(0);
-            if m == 0 {
-                // Cannot happen for a finite goal cost; stop with the bound found so far.
-                break;
+            match self.round() {
+                0 => break,
+                m => h = h.saturating_add(m),
             }
-            h = h.saturating_add(m);
-            let e = self.epoch;
-            for &p in &self.cut {
-                let op = self.ex.rt.pieces[p as usize].op as usize;
-                if self.op_mark[op] != e {
-                    self.op_mark[op] = e;
-                    self.remaining[op] -= m;
-                }
-            }
-            self.ex.run(s, Some(&self.remaining), false, false);
         }
         Some(h)
     }
@@ -397,8 +476,113 @@ mod tests {
         GroundTask::new(&d, &p).expect("grounds")
     }
 
+    /// Two balls to carry to r3 through rooms whose doors need light or a key, and a
+    /// switch whose conditional effects toggle the lights: disjunctive preconditions,
+    /// conditional effects, negative goals and many h_max ties.
+    const ROOMS: &str = "(define (domain rooms) (:requirements :adl :typing)
+       (:types room ball)
+       (:predicates (at ?r - room) (in ?b - ball ?r - room) (held ?b - ball)
+                    (lit ?r - room) (link ?a ?b - room) (key))
+       (:action move :parameters (?a ?b - room)
+         :precondition (and (at ?a) (link ?a ?b) (or (key) (lit ?b)))
+         :effect (and (at ?b) (not (at ?a))))
+       (:action pick :parameters (?x - ball ?r - room) :precondition (and (at ?r) (in ?x ?r))
+         :effect (and (held ?x) (not (in ?x ?r))))
+       (:action drop :parameters (?x - ball ?r - room) :precondition (and (at ?r) (held ?x))
+         :effect (and (in ?x ?r) (not (held ?x))))
+       (:action switch :parameters (?r - room) :precondition (at ?r)
+         :effect (forall (?q - room) (and (when (and (link ?r ?q) (lit ?q)) (not (lit ?q)))
+                                          (when (and (link ?r ?q) (not (lit ?q))) (lit ?q)))))
+       (:action find_key :parameters () :precondition (and (at r2) (not (lit r1))) :effect (key)))";
+    const ROOMS_PROBLEM: &str = "(define (problem p) (:domain rooms)
+       (:objects r1 r2 r3 - room b1 b2 - ball)
+       (:init (at r1) (in b1 r1) (in b2 r2) (lit r2)
+              (link r1 r2) (link r2 r1) (link r2 r3) (link r3 r2))
+       (:goal (and (in b1 r3) (in b2 r3) (not (lit r2)))))";
+
+    /// Every state reachable from the initial one, with its optimal cost to the goal
+    /// (`None`: a dead end), by breadth-first search from each (unit costs).
+    fn reachable_with_costs(t: &GroundTask) -> Vec<(State, Option<u32>)> {
+        let bfs = |from: &State, stop_at_goal: bool| {
+            let mut seen = std::collections::HashSet::from([from.clone()]);
+            let mut layer = vec![from.clone()];
+            let mut depth = 0;
+            while !layer.is_empty() {
+                if stop_at_goal && layer.iter().any(|s| t.is_goal(s)) {
+                    return (seen, Some(depth));
+                }
+                let mut next = vec![];
+                for s in &layer {
+                    for op in t.applicable(s) {
+                        let c = t.operators[op].apply(s);
+                        if seen.insert(c.clone()) {
+                            next.push(c);
+                        }
+                    }
+                }
+                layer = next;
+                depth += 1;
+            }
+            (seen, None)
+        };
+        let (all, _) = bfs(&t.init, false);
+        let mut all: Vec<State> = all.into_iter().collect();
+        all.sort();
+        all.into_iter()
+            .map(|s| {
+                let d = bfs(&s, true).1;
+                (s, d)
+            })
+            .collect()
+    }
+
+    /// After every LM-cut round the incrementally updated h_max costs equal a fresh
+    /// exploration under the lowered costs, every reached piece's supporter is one of its
+    /// costliest preconditions, and the final bound never exceeds the true cost.
+    #[test]
+    fn incremental_lmcut_matches_fresh_exploration_and_is_admissible() {
+        let t = task(ROOMS, ROOMS_PROBLEM);
+        let rel = Relevance::everything(&t);
+        let rt = RelaxedTask::new(&t, rel.mask());
+        let mut lm = LmCut::new(rt.clone());
+        let mut fresh = Exploration::new(rt.clone());
+        let states = reachable_with_costs(&t);
+        assert!(states.len() > 30, "{} states", states.len());
+        let (mut rounds, mut solvable) = (0, 0);
+        for (s, hstar) in &states {
+            let h = lm.evaluate(&t, s, &mut vec![]);
+            assert_eq!(h.is_some(), hstar.is_some(), "dead ends agree");
+            let (Some(h), Some(hstar)) = (h, *hstar) else {
+                continue;
+            };
+            solvable += 1;
+            assert!(h <= hstar, "admissible: {h} > {hstar}");
+            lm.remaining.copy_from_slice(&rt.op_cost);
+            lm.ex.run(s, Some(&lm.remaining), false, false);
+            while lm.ex.cost[rt.goal as usize] > 0 {
+                assert!(lm.round() > 0);
+                rounds += 1;
+                fresh.run(s, Some(&lm.remaining), false, false);
+                assert_eq!(lm.ex.cost, fresh.cost);
+                for p in 0..rt.pieces.len() {
+                    if lm.ex.unmet[p] != 0 {
+                        continue;
+                    }
+                    let max = rt.pre(p).iter().map(|&q| lm.ex.cost[q as usize]).max();
+                    assert_eq!(Some(lm.ex.value[p]), max);
+                    assert_eq!(lm.ex.cost[lm.ex.last_pre[p] as usize], lm.ex.value[p]);
+                }
+            }
+        }
+        assert!(
+            solvable > 10 && rounds > 20,
+            "{solvable} states, {rounds} rounds"
+        );
+    }
+
     fn h(kind: HeuristicKind, t: &GroundTask) -> Option<u32> {
-        kind.build(t).evaluate(t, &t.init, &mut vec![])
+        kind.build(t, &Relevance::new(t))
+            .evaluate(t, &t.init, &mut vec![])
     }
 
     /// `b` then `a`, whose two conditional effects reach both goals: h* = 2. Splitting the
@@ -460,7 +644,7 @@ mod tests {
         );
         assert_eq!(h(HeuristicKind::Hmax, &t), Some(2));
         assert_eq!(h(HeuristicKind::LmCut, &t), Some(4));
-        let mut ff = HeuristicKind::Ff.build(&t);
+        let mut ff = HeuristicKind::Ff.build(&t, &Relevance::new(&t));
         let mut pref = vec![];
         assert_eq!(ff.evaluate(&t, &t.init, &mut pref), Some(4));
         let names: Vec<String> = pref.iter().map(|&o| t.operator_name(o as usize)).collect();

@@ -4,6 +4,7 @@
 //!
 //! Small interchangeable pieces, one interface each: the delete relaxation (`relaxed`),
 //! heuristics on it (`heuristic`: blind, h_max, h_FF with preferred operators, LM-cut),
+//! the backward relevance analysis that prunes operators before a search (`relevance`),
 //! the successor generator (`successors`), the state registry with its memory bound
 //! (`registry`) and the best-first search engines with their statistics (`search`).
 //! It reads the grounded task through `pddl`'s public API only.
@@ -12,6 +13,7 @@ pub mod error;
 pub mod heuristic;
 pub mod registry;
 pub mod relaxed;
+pub mod relevance;
 pub mod search;
 pub mod successors;
 

@@ -60,6 +60,8 @@ pub struct RelaxedTask {
     /// Pieces that add fact `f`, laid out the same way.
     ach_start: Vec<u32>,
     ach_of: Vec<u32>,
+    /// The pieces of operator `o` are `op_start[o]..op_start[o + 1]` (goal pieces last).
+    op_start: Vec<u32>,
     /// The cost of each grounded operator.
     pub op_cost: Vec<u32>,
 }
@@ -205,8 +207,9 @@ fn csr(num_facts: usize, pairs: impl Iterator<Item = (u32, u32)> + Clone) -> (Ve
 }
 
 impl RelaxedTask {
-    /// Compiles the relaxation of `task`.
-    pub fn new(task: &GroundTask) -> RelaxedTask {
+    /// Compiles the relaxation of the operators of `task` marked in `ops` (the relevant
+    /// ones: the others cannot help reach the goal, so they would only cost time).
+    pub fn new(task: &GroundTask, ops: &[bool]) -> RelaxedTask {
         let n = task.facts.len() as u32;
         // Negated facts for every fact some condition needs false.
         let mut neg = vec![u32::MAX; n as usize];
@@ -218,7 +221,8 @@ impl RelaxedTask {
                     negated.push((f, neg[f as usize]));
                 }
             };
-            let conds = task.operators.iter().flat_map(|o| {
+            let kept = task.operators.iter().zip(ops).filter(|&(_, &k)| k);
+            let conds = kept.flat_map(|(o, _)| {
                 std::iter::once(&o.pre).chain(o.cond_effects.iter().map(|ce| &ce.cond))
             });
             for c in conds.chain(&task.goal) {
@@ -257,7 +261,12 @@ impl RelaxedTask {
             );
             v
         };
+        let mut op_start = Vec::with_capacity(task.operators.len() + 1);
         for (i, o) in task.operators.iter().enumerate() {
+            op_start.push(pieces.len() as u32);
+            if !ops[i] {
+                continue;
+            }
             let pre = condition_dnf(&o.pre, &neg);
             let add = gains(&o.add, &o.del);
             if !add.is_empty() {
@@ -276,6 +285,7 @@ impl RelaxedTask {
                 }
             }
         }
+        op_start.push(pieces.len() as u32);
         for (j, g) in task.goal.iter().enumerate() {
             for d in condition_dnf(g, &neg) {
                 push(&d, &[first_goal + j as u32], NO_OP, &mut pieces);
@@ -307,6 +317,7 @@ impl RelaxedTask {
             pre_of,
             ach_start,
             ach_of,
+            op_start,
             op_cost: task.operators.iter().map(|o| o.cost).collect(),
         }
     }
@@ -335,6 +346,12 @@ impl RelaxedTask {
     #[inline]
     pub fn achievers(&self, f: u32) -> &[u32] {
         &self.ach_of[self.ach_start[f as usize] as usize..self.ach_start[f as usize + 1] as usize]
+    }
+
+    /// The pieces of grounded operator `op` (all of them change cost when its cost does).
+    #[inline]
+    pub fn pieces_of(&self, op: u32) -> std::ops::Range<usize> {
+        self.op_start[op as usize] as usize..self.op_start[op as usize + 1] as usize
     }
 
     /// The cost of piece `p` under the per-operator costs `costs` (goal pieces cost 0).

@@ -8,6 +8,9 @@
 //!   extra turns each time the best `h` so far improves (Fast Downward's boosting).
 //! - A* and weighted A* reopen a closed state reached by a cheaper path (needed with
 //!   LM-cut, which is admissible but not consistent); GBFS does not.
+//! - Every engine searches only the operators the backward relevance analysis keeps
+//!   (`relevance`; optimal plans stay optimal) and clears the facts no relevant
+//!   operator reads, so that states differing only there are one state.
 //! - The goal test is at expansion, so A* with an admissible heuristic returns an
 //!   optimal plan. States the heuristic proves dead are pruned; when the open lists run
 //!   empty every reachable state has been looked at, which proves the task unsolvable.
@@ -20,6 +23,7 @@ use std::time::{Duration, Instant};
 use super::error::PlannerError;
 use super::heuristic::HeuristicKind;
 use super::registry::{StateId, StateRegistry};
+use super::relevance::Relevance;
 use super::successors::Successors;
 use crate::pddl::GroundTask;
 
@@ -67,6 +71,9 @@ pub struct Config {
     pub timeout: Option<Duration>,
     /// The most states the search may register: its memory bound.
     pub max_states: usize,
+    /// Search only the operators the backward relevance analysis keeps (`relevance`);
+    /// `false` searches the whole task (what tests compare against).
+    pub prune_irrelevant: bool,
 }
 
 /// The default memory bound: at 10 million states a registry of these tasks holds well
@@ -83,6 +90,7 @@ impl Config {
             preferred: true,
             timeout: None,
             max_states: DEFAULT_MAX_STATES,
+            prune_irrelevant: true,
         }
     }
 
@@ -94,6 +102,7 @@ impl Config {
             preferred: false,
             timeout: None,
             max_states: DEFAULT_MAX_STATES,
+            prune_irrelevant: true,
         }
     }
 }
@@ -147,6 +156,8 @@ pub struct Stats {
     pub registry_bytes: usize,
     /// The heuristic value of the initial state (`None`: a proven dead end).
     pub initial_h: Option<u32>,
+    /// Operators left after the relevance analysis.
+    pub relevant_operators: usize,
     pub time: Duration,
 }
 
@@ -163,10 +174,11 @@ impl fmt::Display for Stats {
         )?;
         write!(
             f,
-            "; registered {} states ({} KiB), initial h {}, search time {:.3} ms",
+            "; registered {} states ({} KiB), initial h {}, relevant operators {}, search time {:.3} ms",
             self.registered,
             self.registry_bytes.div_ceil(1024),
             h,
+            self.relevant_operators,
             self.time.as_secs_f64() * 1e3
         )
     }
@@ -213,12 +225,16 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     }
     let start = Instant::now();
     let deadline = cfg.timeout.map(|t| start + t);
-    let mut heur = cfg.heuristic.build(task);
+    let rel = relevance(task, cfg);
+    let mut heur = cfg.heuristic.build(task, &rel);
     let optimal = cfg.engine == Engine::Astar && heur.admissible();
-    let succ = Successors::new(task);
+    let succ = Successors::new(task, &rel);
     let mut reg = StateRegistry::new(task.init.words().len(), cfg.max_states.max(1));
     let mut nodes: Vec<Node> = vec![];
-    let mut stats = Stats::default();
+    let mut stats = Stats {
+        relevant_operators: rel.count(),
+        ..Stats::default()
+    };
     let mut open: [BinaryHeap<Entry>; 2] = [BinaryHeap::new(), BinaryHeap::new()];
     let use_pref = cfg.preferred && cfg.engine != Engine::Astar;
     let mut turns = [0i64; 2];
@@ -233,19 +249,21 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     let mut preferred = vec![];
     let mut child_pref = vec![];
     let mut ops = vec![];
-    let mut state = task.init.clone();
-    let mut child = task.init.clone();
+    let mut init = task.init.clone();
+    rel.forget(&mut init);
+    let mut state = init.clone();
+    let mut child = init.clone();
 
     let finish = |status, plan, stats, reg: &StateRegistry| {
         Ok(result(task, status, plan, stats, reg, start, optimal))
     };
 
-    let (root, _) = match reg.insert(&task.init) {
+    let (root, _) = match reg.insert(&init) {
         Ok(x) => x,
         Err(_) => return finish(Status::MemoryLimit, vec![], stats, &reg),
     };
     stats.evaluated += 1;
-    let h0 = heur.evaluate(task, &task.init, &mut preferred);
+    let h0 = heur.evaluate(task, &init, &mut preferred);
     stats.initial_h = h0;
     let Some(h0) = h0 else {
         stats.dead_ends += 1;
@@ -293,6 +311,7 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
         for &op in &ops {
             let o = &task.operators[op as usize];
             o.apply_into(&state, &mut child);
+            rel.forget(&mut child);
             stats.generated += 1;
             let ng = node.g.saturating_add(o.cost);
             let (cid, new) = match reg.insert(&child) {
@@ -346,6 +365,15 @@ pub fn search(task: &GroundTask, cfg: &Config) -> Result<SearchResult, PlannerEr
     }
 }
 
+/// The relevance analysis `cfg` asks for.
+fn relevance(task: &GroundTask, cfg: &Config) -> Relevance {
+    if cfg.prune_irrelevant {
+        Relevance::new(task)
+    } else {
+        Relevance::everything(task)
+    }
+}
+
 /// The operators from the root to `id`, following `link` (parent, operator).
 fn trace<N>(nodes: &[N], id: StateId, link: impl Fn(&N) -> (StateId, u32)) -> Vec<u32> {
     let mut plan = vec![];
@@ -395,12 +423,16 @@ type LazyEntry = Reverse<(u32, u64, StateId, u32)>;
 fn lazy_gbfs(task: &GroundTask, cfg: &Config) -> SearchResult {
     let start = Instant::now();
     let deadline = cfg.timeout.map(|t| start + t);
-    let mut heur = cfg.heuristic.build(task);
-    let succ = Successors::new(task);
+    let rel = relevance(task, cfg);
+    let mut heur = cfg.heuristic.build(task, &rel);
+    let succ = Successors::new(task, &rel);
     let mut reg = StateRegistry::new(task.init.words().len(), cfg.max_states.max(1));
     // Per registered state: (parent, operator, g); every registered state is closed.
     let mut nodes: Vec<(StateId, u32, u32)> = vec![];
-    let mut stats = Stats::default();
+    let mut stats = Stats {
+        relevant_operators: rel.count(),
+        ..Stats::default()
+    };
     let mut open: [BinaryHeap<LazyEntry>; 2] = [BinaryHeap::new(), BinaryHeap::new()];
     let use_pref = cfg.preferred;
     let mut turns = [0i64; 2];
@@ -437,6 +469,7 @@ fn lazy_gbfs(task: &GroundTask, cfg: &Config) -> SearchResult {
             stats.generated += 1;
             nodes[pid as usize].2.saturating_add(o.cost)
         };
+        rel.forget(&mut state);
         let id = match reg.insert(&state) {
             Ok((_, false)) => continue,
             Ok((id, true)) => id,

@@ -3,6 +3,7 @@
 //! state only looks at the operators filed under the facts it holds (and the few with no
 //! positive precondition).
 
+use super::relevance::Relevance;
 use crate::pddl::{GroundTask, State};
 
 pub struct Successors {
@@ -14,11 +15,16 @@ pub struct Successors {
 }
 
 impl Successors {
-    pub fn new(task: &GroundTask) -> Self {
+    /// The generator of the operators `rel` keeps.
+    pub fn new(task: &GroundTask, rel: &Relevance) -> Self {
         let n = task.facts.len();
         let mut start = vec![0u32; n + 1];
         let mut unfiled = vec![];
-        for (i, o) in task.operators.iter().enumerate() {
+        let kept = || {
+            let ops = task.operators.iter().enumerate();
+            ops.filter(|&(i, _)| rel.relevant(i as u32))
+        };
+        for (i, o) in kept() {
             match o.pre.pos.first() {
                 Some(&f) => start[f as usize + 1] += 1,
                 None => unfiled.push(i as u32),
@@ -29,7 +35,7 @@ impl Successors {
         }
         let mut fill = start.clone();
         let mut ops = vec![0u32; start[n] as usize];
-        for (i, o) in task.operators.iter().enumerate() {
+        for (i, o) in kept() {
             if let Some(&f) = o.pre.pos.first() {
                 ops[fill[f as usize] as usize] = i as u32;
                 fill[f as usize] += 1;
