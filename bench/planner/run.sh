@@ -11,5 +11,6 @@ if ! "$VENV/bin/python" -c "import up_fast_downward" 2>/dev/null; then
     "$VENV/bin/pip" install --quiet "up-fast-downward==1.0.0"
 fi
 cargo build --release --bin nesypr
-cp target/release/nesypr "$VENV/nesypr"
+# A renamed copy: a part already running keeps its binary (no "text file busy").
+cp target/release/nesypr "$VENV/nesypr.$$" && mv -f "$VENV/nesypr.$$" "$VENV/nesypr"
 exec "$VENV/bin/python" bench/planner/run.py "$@"
