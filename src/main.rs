@@ -115,6 +115,9 @@ enum Command {
         /// The most states the search may store (its memory bound).
         #[arg(long, default_value_t = planner::DEFAULT_MAX_STATES)]
         max_states: usize,
+        /// Search every operator (no backward relevance pruning), to compare.
+        #[arg(long)]
+        keep_irrelevant: bool,
     },
 }
 
@@ -299,6 +302,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             heuristic,
             timeout,
             max_states,
+            keep_irrelevant,
         } => {
             let t0 = std::time::Instant::now();
             let d = pddl::Domain::from_file(&domain)?;
@@ -314,6 +318,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 cfg.engine = planner::Engine::parse(&name, weight)?;
                 cfg.preferred &= cfg.engine != planner::Engine::Astar;
             }
+            cfg.prune_irrelevant = !keep_irrelevant;
             if let Some(name) = heuristic {
                 cfg.heuristic = name.parse()?;
                 cfg.preferred &= cfg.heuristic == planner::HeuristicKind::Ff;
