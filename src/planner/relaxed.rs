@@ -188,8 +188,12 @@ fn condition_dnf(c: &Condition, neg: &[u32]) -> Dnf {
     acc
 }
 
-/// Builds the CSR index `start`/`of` from (fact, piece) pairs.
-fn csr(num_facts: usize, pairs: impl Iterator<Item = (u32, u32)> + Clone) -> (Vec<u32>, Vec<u32>) {
+/// Builds the CSR index `start`/`of` from (fact, item) pairs: the items of fact `f` are
+/// `of[start[f]..start[f + 1]]`, in the order given.
+pub(super) fn csr(
+    num_facts: usize,
+    pairs: impl Iterator<Item = (u32, u32)> + Clone,
+) -> (Vec<u32>, Vec<u32>) {
     let mut start = vec![0u32; num_facts + 1];
     for (f, _) in pairs.clone() {
         start[f as usize + 1] += 1;

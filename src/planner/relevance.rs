@@ -17,6 +17,7 @@
 //! costs no more. In VirtualHome this removes `find`, `look_at`, `turn_to`, `wipe`,
 //! `wash`... (71 of the 159 operators of Wash_dishes_with_dishwasher/650_2).
 
+use super::relaxed::csr;
 use crate::pddl::{Cond, Condition, GroundTask, State};
 
 /// A fact's needs, as bits.
@@ -31,33 +32,9 @@ pub struct Relevance {
     unread: Vec<u32>,
 }
 
-/// Fact → the operators that can make it true (or false): `of[start[f]..start[f + 1]]`.
-struct Index {
-    start: Vec<u32>,
-    of: Vec<u32>,
-}
-
-impl Index {
-    fn new(n: usize, pairs: &[(u32, u32)]) -> Index {
-        let mut start = vec![0u32; n + 1];
-        for &(f, _) in pairs {
-            start[f as usize + 1] += 1;
-        }
-        for i in 0..n {
-            start[i + 1] += start[i];
-        }
-        let mut fill = start.clone();
-        let mut of = vec![0u32; pairs.len()];
-        for &(f, op) in pairs {
-            of[fill[f as usize] as usize] = op;
-            fill[f as usize] += 1;
-        }
-        Index { start, of }
-    }
-
-    fn get(&self, f: u32) -> &[u32] {
-        &self.of[self.start[f as usize] as usize..self.start[f as usize + 1] as usize]
-    }
+/// `of[start[f]..start[f + 1]]`: the operators filed under fact `f` (a CSR index).
+fn filed((start, of): &(Vec<u32>, Vec<u32>), f: u32) -> &[u32] {
+    &of[start[f as usize] as usize..start[f as usize + 1] as usize]
 }
 
 /// The fixpoint's state: what each fact is needed for, and facts whose needs grew.
@@ -113,7 +90,9 @@ impl Relevance {
                     .map(|&f| (f, i)),
             );
         }
-        let (adders, deleters) = (Index::new(n, &adds), Index::new(n, &dels));
+        // Fact → the operators that can make it true, and false.
+        let adders = csr(n, adds.iter().copied());
+        let deleters = csr(n, dels.iter().copied());
         let mut needs = Needs {
             need: vec![0; n],
             queue: vec![],
@@ -125,10 +104,10 @@ impl Relevance {
             let mut ops: &[u32] = &[];
             let mut more: &[u32] = &[];
             if need & (TRUE | EXACT) != 0 {
-                ops = adders.get(f);
+                ops = filed(&adders, f);
             }
             if need & (FALSE | EXACT) != 0 {
-                more = deleters.get(f);
+                more = filed(&deleters, f);
             }
             for &op in ops.iter().chain(more) {
                 if std::mem::replace(&mut relevant[op as usize], true) {

@@ -3,6 +3,7 @@
 //! state only looks at the operators filed under the facts it holds (and the few with no
 //! positive precondition).
 
+use super::relaxed::csr;
 use super::relevance::Relevance;
 use crate::pddl::{GroundTask, State};
 
@@ -17,30 +18,16 @@ pub struct Successors {
 impl Successors {
     /// The generator of the operators `rel` keeps.
     pub fn new(task: &GroundTask, rel: &Relevance) -> Self {
-        let n = task.facts.len();
-        let mut start = vec![0u32; n + 1];
-        let mut unfiled = vec![];
         let kept = || {
             let ops = task.operators.iter().enumerate();
             ops.filter(|&(i, _)| rel.relevant(i as u32))
         };
-        for (i, o) in kept() {
-            match o.pre.pos.first() {
-                Some(&f) => start[f as usize + 1] += 1,
-                None => unfiled.push(i as u32),
-            }
-        }
-        for f in 0..n {
-            start[f + 1] += start[f];
-        }
-        let mut fill = start.clone();
-        let mut ops = vec![0u32; start[n] as usize];
-        for (i, o) in kept() {
-            if let Some(&f) = o.pre.pos.first() {
-                ops[fill[f as usize] as usize] = i as u32;
-                fill[f as usize] += 1;
-            }
-        }
+        let filed = kept().filter_map(|(i, o)| o.pre.pos.first().map(|&f| (f, i as u32)));
+        let (start, ops) = csr(task.facts.len(), filed);
+        let unfiled = kept()
+            .filter(|(_, o)| o.pre.pos.is_empty())
+            .map(|(i, _)| i as u32)
+            .collect();
         Successors {
             start,
             ops,
