@@ -8,6 +8,7 @@ pub mod assets;
 pub mod bank;
 pub mod bundle;
 pub mod decode;
+pub mod ipc;
 pub mod memory;
 pub mod model;
 pub mod pddl;
