@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, pddl, train};
+use nesypr::{bundle, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -83,6 +83,37 @@ enum Command {
         #[arg(long, default_value_t = 2)]
         threads: usize,
     },
+    /// A whole plan for a task in one inference, with contrastive planning against the
+    /// procedure banks; prints the plan, its validation and the latency split.
+    Plan {
+        /// The bundle folder (e.g. models/minecraft).
+        #[arg(long)]
+        bundle: PathBuf,
+        domain: PathBuf,
+        problem: PathBuf,
+        /// The bank file (created if missing; tied to the bundle). Default: banks in memory.
+        #[arg(long)]
+        banks: Option<PathBuf>,
+        /// Decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// full, plus-only, minus-only, without-cp, follow-plus or follow-minus.
+        #[arg(long, default_value = "full")]
+        ablation: String,
+        /// "w/o the procedure-book": the plan reads M in place of R (with without-cp).
+        #[arg(long)]
+        without_book: bool,
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        /// Closed loop: stop after this many actions.
+        #[arg(long)]
+        max_actions: Option<usize>,
+        /// Give the banks the validator's verdict as the task's feedback.
+        #[arg(long)]
+        feedback: bool,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// Run a plan on a PDDL problem: the first failing step and precondition, the
     /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
     Validate {
@@ -129,7 +160,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", report(&e));
             ExitCode::FAILURE
         }
     }
@@ -275,6 +306,50 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 m.write(&dir)?;
             }
         }
+        Command::Plan {
+            bundle,
+            domain,
+            problem,
+            banks,
+            constrain,
+            ablation,
+            without_book,
+            max_tokens,
+            max_actions,
+            feedback,
+            threads,
+        } => {
+            let d = pddl::Domain::from_file(&domain)?;
+            let p = pddl::Problem::from_file(&problem, &d)?;
+            let opts = runtime::RuntimeOptions {
+                banks,
+                constrain: constrain.parse()?,
+                ablation: ablation.parse()?,
+                without_book,
+                threads,
+                max_plan_tokens: max_tokens,
+                max_actions,
+                ..runtime::RuntimeOptions::default()
+            };
+            let mut rt = runtime::Runtime::open(&bundle, opts)?;
+            let out = rt.plan(0, &d, &p)?;
+            println!("{out}");
+            if feedback {
+                let r = rt.feedback(0, out.success())?;
+                println!(
+                    "feedback {}: {} procedures stored, {} already there, {} evicted (event {})",
+                    if out.success() {
+                        "success → M+"
+                    } else {
+                        "failure → M-"
+                    },
+                    r.stored,
+                    r.duplicates,
+                    r.evicted,
+                    r.seq
+                );
+            }
+        }
         Command::Validate {
             domain,
             problem,
@@ -344,4 +419,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The error and its causes, each said once: a message that already ends with its cause's
+/// text (a thiserror `{source}`) is not followed by it again.
+fn report(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
 }
