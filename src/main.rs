@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, pddl, runtime, train};
+use nesypr::{bundle, ipc, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -113,6 +113,31 @@ enum Command {
         feedback: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+    },
+    /// The planning daemon: serves plans and takes feedback over iceoryx2 shared memory
+    /// (docs/ipc.md) until SIGTERM or SIGINT.
+    Serve {
+        /// The daemon's config file (example: tools/systemd/serve.toml).
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// A stand-in perception process: sends PDDL problem files to a running daemon and
+    /// prints the plans; with --feedback also the executor, reporting each plan's outcome in
+    /// the simulator.
+    Client {
+        /// The daemon's instance name.
+        #[arg(long, default_value = "nesypr")]
+        instance: String,
+        /// The domain file the problems are written for.
+        #[arg(long)]
+        domain: PathBuf,
+        problems: Vec<PathBuf>,
+        /// Run each plan in the PDDL simulator and send the verdict as feedback.
+        #[arg(long)]
+        feedback: bool,
+        /// Seconds to wait for each answer.
+        #[arg(long, default_value_t = 120.0)]
+        timeout: f64,
     },
     /// Run a plan on a PDDL problem: the first failing step and precondition, the
     /// sub-goals met. Exits 0 only for a valid plan that reaches the goal.
@@ -349,6 +374,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     r.seq
                 );
             }
+        }
+        Command::Serve { config } => {
+            let cfg = ipc::DaemonConfig::read(&config)?;
+            let c = cfg.clone();
+            ipc::serve(&cfg, move || ipc::bundles::Bundles::open(&c))?;
+        }
+        Command::Client {
+            instance,
+            domain,
+            problems,
+            feedback,
+            timeout,
+        } => {
+            let opts = ipc::perception::Options {
+                instance,
+                domain,
+                problems,
+                feedback,
+                timeout: std::time::Duration::try_from_secs_f64(timeout)
+                    .map_err(|e| anyhow::anyhow!("--timeout: {e}, expected seconds >= 0"))?,
+            };
+            let n = ipc::perception::run(&opts, &mut std::io::stdout().lock())?;
+            eprintln!(
+                "{} sent, {} planned, {} succeeded in the simulator, {} acknowledged",
+                n.sent, n.planned, n.succeeded, n.acknowledged
+            );
         }
         Command::Validate {
             domain,

@@ -244,6 +244,7 @@ fn a_dead_subscriber_blocks_a_retrying_publisher_until_cleanup() {
 /// SIGTERM kills the process; after it the signal is only recorded, and the process learns of
 /// it from the next `node.wait()` (or `WaitSet` run), which returns `TerminationRequest` for
 /// either signal (`Interrupt` only when the signal cuts short that wait's own sleep).
+/// (The daemon's `WaitSet` reports either signal as `Interrupt`: it is cut short by it.)
 /// The daemon waits only in a `WaitSet`, right after start-up, so that SIGTERM lets it flush.
 #[test]
 fn termination_signals_are_only_seen_through_node_wait() {

@@ -127,7 +127,8 @@ pub struct Ack {
 
 /// A connection to one daemon instance.
 pub struct Client {
-    node: Node<S>,
+    /// Owns the ports below (kept alive with them).
+    _node: Node<S>,
     plan: iceoryx2::port::client::Client<S, PlanRequest, (), PlanResponse, ()>,
     feedback: Publisher<S, Feedback, ()>,
     acks: Subscriber<S, FeedbackAck, ()>,
@@ -136,12 +137,13 @@ pub struct Client {
     next_task: u64,
 }
 
-/// Longest single sleep while waiting, so that a signal or a vanished daemon is noticed.
+/// Longest single sleep while waiting, so that a vanished daemon is noticed.
 const SLICE: Duration = Duration::from_millis(200);
 
 impl Client {
     /// Connects to the daemon serving `instance`; `IpcError::NoDaemon` if none does.
     pub fn connect(instance: &str) -> Result<Self, IpcError> {
+        super::services::quiet_iceoryx2();
         let node = NodeBuilder::new()
             .create::<S>()
             .map_err(ice("creating the client's node"))?;
@@ -175,7 +177,7 @@ impl Client {
             .create()
             .map_err(ice("creating the client listener"))?;
         Ok(Client {
-            node,
+            _node: node,
             plan,
             feedback,
             acks,
@@ -303,13 +305,9 @@ impl Client {
         if left.is_zero() {
             return Err(IpcError::Timeout(timeout));
         }
-        let woken = self
-            .woken
+        self.woken
             .timed_wait(|_| {}, left.min(SLICE))
             .map_err(ice("waiting for the daemon"))?;
-        if woken == 0 && self.node.wait(Duration::ZERO).is_err() {
-            return Err(IpcError::Interrupted);
-        }
         Ok(())
     }
 }

@@ -40,7 +40,7 @@ use super::payload::{
 };
 use super::queue::{Job, Queue};
 use super::request::Sections;
-use super::services::{ACK_SENT, Limits, RESPONSE_SENT, Services, ice};
+use super::services::{self, ACK_SENT, Limits, REQUEST_SENT, RESPONSE_SENT, Services, ice};
 
 type S = ipc_threadsafe::Service;
 type Active = ActiveRequest<S, PlanRequest, (), PlanResponse, ()>;
@@ -94,6 +94,10 @@ struct PlanJob {
 struct Answer {
     ack: Publisher<S, FeedbackAck, ()>,
     notify: Notifier<S>,
+    /// Wakes the IPC thread: iceoryx2 lets the server hold only `requests_per_client`
+    /// requests of one client, so a client's next request may be waiting until the planner
+    /// thread has released the one it answered.
+    released: Notifier<S>,
 }
 
 impl Answer {
@@ -110,6 +114,11 @@ impl Answer {
                 .notifier_builder()
                 .create()
                 .map_err(ice("creating the client notifier"))?,
+            released: s
+                .daemon
+                .notifier_builder()
+                .create()
+                .map_err(ice("creating the release notifier"))?,
         })
     }
 
@@ -170,6 +179,7 @@ where
     P: Planner,
     F: FnOnce() -> Result<P, String> + Send + 'static,
 {
+    services::quiet_iceoryx2();
     let node = NodeBuilder::new()
         .name(&NodeName::new("nesypr-serve").map_err(ice("node name"))?)
         .create::<S>()
@@ -289,8 +299,10 @@ where
         }
     });
     match &result {
-        Ok(WaitSetRunResult::TerminationRequest) => info!("SIGTERM: stopping"),
-        Ok(WaitSetRunResult::Interrupt) => info!("SIGINT: stopping"),
+        // The WaitSet reports either signal as an interrupt when it cuts its sleep short.
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+            info!("SIGTERM or SIGINT: stopping")
+        }
         Ok(r) => debug!(?r, "wait set returned"),
         Err(e) => warn!(?e, "wait set failed"),
     }
@@ -314,7 +326,15 @@ fn take_requests(
     domains: &[Domain],
     summary: &mut Summary,
 ) -> Result<(), IpcError> {
-    while let Some(active) = server.receive().map_err(ice("receiving a request"))? {
+    loop {
+        let active = match server.receive() {
+            Ok(Some(a)) => a,
+            Ok(None) => break,
+            // A client's next request while the planner thread still holds its last one:
+            // taken when that one is released (`Answer::released`).
+            Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => break,
+            Err(e) => return Err(ice("receiving a request")(e)),
+        };
         let received = Instant::now();
         let checked = Sections::of(active.payload()).and_then(|s| {
             let (i, d) = s.domain_in(domains)?;
@@ -431,6 +451,11 @@ where
                         answer.refuse(&j.active, j.received, Status::Failed, &e)?;
                     }
                 }
+                drop(j);
+                answer
+                    .released
+                    .notify_with_custom_event_id(REQUEST_SENT)
+                    .map_err(ice("waking the IPC thread"))?;
             }
             Job::Refuse(j) => {
                 answer.refuse(

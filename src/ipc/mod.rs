@@ -9,9 +9,11 @@
 //! | `queue.rs` | the bounded hand-over between the IPC thread and the planner thread |
 //! | `config.rs` | the daemon's config file |
 //! | `daemon.rs` | the daemon: start-up, IPC loop, planner thread, shutdown |
+//! | `bundles.rs` | the daemon's planner: the served bundles' runtimes and their bank files |
 //! | `client.rs` | the Rust client: plan requests and feedback, waiting on events |
 //! | `perception.rs` | `nesypr client`: problem files → requests, plans printed, simulated, fed back |
 
+pub mod bundles;
 pub mod client;
 pub mod config;
 pub mod daemon;
@@ -71,6 +73,4 @@ pub enum IpcError {
     UnknownStatus(u32),
     #[error("the feedback reached no daemon (it is not running, or its buffer is full)")]
     NotDelivered,
-    #[error("interrupted by a signal")]
-    Interrupted,
 }

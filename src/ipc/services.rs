@@ -60,6 +60,13 @@ pub fn check_instance(instance: &str) -> Result<(), IpcError> {
     }
 }
 
+/// iceoryx2 logs to the console on its own; keep only its errors (a missing config file
+/// is a warning there, and our errors say what failed in our terms). `IOX2_LOG_LEVEL`
+/// overrides it.
+pub fn quiet_iceoryx2() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+}
+
 /// Wraps an iceoryx2 error with what was being done.
 pub(crate) fn ice<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> IpcError {
     let what = what.into();
