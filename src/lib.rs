@@ -9,6 +9,7 @@ pub mod bank;
 pub mod bundle;
 pub mod decode;
 pub mod eval;
+pub mod ipc;
 pub mod memory;
 pub mod model;
 pub mod pddl;
