@@ -16,7 +16,7 @@ pub mod run;
 
 pub use constraint::{Advance, Automaton, Constraint, ConstraintError, Mode};
 pub use contrastive::{ContrastiveError, THETA, choose, p_cp};
-pub use run::{Decoded, Decoder, Rule};
+pub use run::{Branches, Decoded, Decoder, DeviceBranches, Rule};
 
 use std::str::FromStr;
 
@@ -31,6 +31,8 @@ pub enum DecodeError {
     Constraint(#[from] ConstraintError),
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error(transparent)]
+    Device(#[from] crate::model::device::DeviceError),
     #[error("decoding rule {rule:?} needs {need} branch(es), {got} given")]
     Branches { rule: Rule, need: usize, got: usize },
     #[error("logits are all NaN")]

@@ -4,15 +4,99 @@
 //! token the constraint forces after it without a choice, and feeds the chosen and forced
 //! tokens to every branch in one forward pass (rows of a prefill). The caller owns the
 //! model's [`BlockHook`]: the memory module reads R+ in sequence 0 and R- in sequence 1.
+//! The loop runs on anything that implements [`Branches`]: the CPU backbone (`run`) or
+//! the device path (`model::device::DeviceState`).
 
 use std::sync::Arc;
 
 use super::DecodeError;
 use super::constraint::{Advance, Constraint};
 use super::contrastive::choose;
+use crate::model::device::{DeviceModel, DeviceState};
 use crate::model::generate::{Stop, StopReason, argmax, prefill};
 use crate::model::kv_cache::KvCache;
 use crate::model::llama::{BlockHook, Model, Row, Scratch};
+
+/// The model side of the decoding loop: branches that always take the same tokens.
+pub trait Branches {
+    /// How many branches (1 or 2).
+    fn count(&self) -> usize;
+    /// The branches' next-token logits, branch-major (`vocab` each).
+    fn logits(&self) -> &[f32];
+    /// Positions left in the fullest branch.
+    fn remaining(&self) -> usize;
+    /// Runs `tokens` through every branch; their logits afterwards.
+    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError>;
+}
+
+/// The CPU backbone's branches: one cache each, a batch of rows per feed.
+struct CpuBranches<'a, 'c> {
+    model: &'a Model,
+    scratch: &'a mut Scratch,
+    caches: &'a mut [&'c mut KvCache],
+    hook: &'a mut dyn BlockHook,
+    rows: &'a mut Vec<Row>,
+}
+
+impl Branches for CpuBranches<'_, '_> {
+    fn count(&self) -> usize {
+        self.caches.len()
+    }
+
+    fn logits(&self) -> &[f32] {
+        self.scratch.logits()
+    }
+
+    fn remaining(&self) -> usize {
+        self.caches.iter().map(|c| c.remaining()).min().unwrap_or(0)
+    }
+
+    /// Rows of every branch, in chunks of the scratch's rows, logits after the last chunk.
+    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError> {
+        let n = self.caches.len();
+        let per = (self.scratch.max_rows() / n).max(1);
+        let chunks = tokens.len().div_ceil(per);
+        for (i, part) in tokens.chunks(per).enumerate() {
+            self.rows.clear();
+            for seq in 0..n {
+                self.rows
+                    .extend(part.iter().map(|&token| Row { seq, token }));
+            }
+            self.model.forward(
+                self.scratch,
+                self.rows,
+                self.caches,
+                self.hook,
+                i + 1 == chunks,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The device path's branches: the sequences of a [`DeviceState`].
+pub struct DeviceBranches<'a> {
+    pub model: &'a DeviceModel,
+    pub state: &'a mut DeviceState,
+}
+
+impl Branches for DeviceBranches<'_> {
+    fn count(&self) -> usize {
+        self.state.batch()
+    }
+
+    fn logits(&self) -> &[f32] {
+        self.state.logits()
+    }
+
+    fn remaining(&self) -> usize {
+        self.state.remaining()
+    }
+
+    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError> {
+        Ok(self.state.forward(self.model, tokens, true)?)
+    }
+}
 
 /// How a token is chosen from the branches' (masked) logits.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -106,26 +190,47 @@ impl Decoder {
         }
     }
 
-    /// Decodes a plan. `caches` are the branches (one per `Rule::branches`), each already
-    /// holding the prompt, and `scratch.logits()` holds their next-token logits (see
-    /// [`share_prompt`]). Stops at a token of `stop.tokens`, at the constraint's end token,
-    /// after `stop.max_tokens` tokens, or when a cache is full.
+    /// Decodes a plan on the CPU backbone. `caches` are the branches (one per
+    /// `Rule::branches`), each already holding the prompt, and `scratch.logits()` holds
+    /// their next-token logits (see [`share_prompt`]). As [`Decoder::run_on`].
     pub fn run(
         &mut self,
         model: &Model,
         scratch: &mut Scratch,
         caches: &mut [&mut KvCache],
         hook: &mut dyn BlockHook,
+        constraint: Option<&mut Constraint>,
+        stop: &Stop,
+    ) -> Result<Decoded, DecodeError> {
+        let mut rows = std::mem::take(&mut self.rows);
+        let mut b = CpuBranches {
+            model,
+            scratch,
+            caches,
+            hook,
+            rows: &mut rows,
+        };
+        let out = self.run_on(&mut b, constraint, stop);
+        self.rows = rows;
+        out
+    }
+
+    /// Decodes a plan on `branches` (one per `Rule::branches`), whose logits are those
+    /// after the prompt. Stops at a token of `stop.tokens`, at the constraint's end token,
+    /// after `stop.max_tokens` tokens, or when a branch is full.
+    pub fn run_on(
+        &mut self,
+        branches: &mut dyn Branches,
         mut constraint: Option<&mut Constraint>,
         stop: &Stop,
     ) -> Result<Decoded, DecodeError> {
         let rule = self.rule;
         let n = rule.branches();
-        if caches.len() != n {
+        if branches.count() != n {
             return Err(DecodeError::Branches {
                 rule,
                 need: n,
-                got: caches.len(),
+                got: branches.count(),
             });
         }
         let mut d = Decoded {
@@ -136,7 +241,7 @@ impl Decoder {
             forwards: 0,
         };
         while d.tokens.len() < stop.max_tokens {
-            let logits = &scratch.logits()[..n * self.vocab];
+            let logits = branches.logits().get(..n * self.vocab).unwrap_or(&[]);
             let t = self.choose(logits, constraint.as_deref_mut())?;
             d.chosen += 1;
             self.pending.clear();
@@ -170,37 +275,14 @@ impl Decoder {
             if d.tokens.len() == stop.max_tokens {
                 break;
             }
-            if caches.iter().any(|c| c.remaining() < self.pending.len()) {
+            if branches.remaining() < self.pending.len() {
                 d.stop = StopReason::CacheFull;
                 return Ok(d);
             }
-            self.feed(model, scratch, caches, hook)?;
+            branches.feed(&self.pending)?;
             d.forwards += 1;
         }
         Ok(d)
-    }
-
-    /// Runs the pending tokens through every branch, in chunks of the scratch's rows,
-    /// with logits after the last chunk.
-    fn feed(
-        &mut self,
-        model: &Model,
-        scratch: &mut Scratch,
-        caches: &mut [&mut KvCache],
-        hook: &mut dyn BlockHook,
-    ) -> Result<(), DecodeError> {
-        let n = caches.len();
-        let per = (scratch.max_rows() / n).max(1);
-        let chunks = self.pending.len().div_ceil(per);
-        for (i, part) in self.pending.chunks(per).enumerate() {
-            self.rows.clear();
-            for seq in 0..n {
-                self.rows
-                    .extend(part.iter().map(|&token| Row { seq, token }));
-            }
-            model.forward(scratch, &self.rows, caches, hook, i + 1 == chunks)?;
-        }
-        Ok(())
     }
 }
 

@@ -321,6 +321,23 @@ impl MemoryVars {
             .as_tensor()
     }
 
+    /// Memory layer `i`'s parameters.
+    fn layer(&self, i: usize) -> MemLayer<'_> {
+        MemLayer {
+            slots: self.v(i, "slots"),
+            w_qw: self.v(i, "w_qw"),
+            w_kw: self.v(i, "w_kw"),
+            w_vw: self.v(i, "w_vw"),
+            w_up: self.v(i, "w_up"),
+            b_up: self.v(i, "b_up"),
+            w_qr: self.v(i, "w_qr"),
+            w_kr: self.v(i, "w_kr"),
+            g_o: self.v(i, "g_o"),
+            b_o: self.v(i, "b_o"),
+            w_o: self.v(i, "w_o"),
+        }
+    }
+
     /// Every tensor, the book included, as f32 values.
     pub fn tensors(&self) -> Result<NamedTensors, MemoryError> {
         let mut out = Vec::new();
@@ -375,7 +392,6 @@ pub fn forward(
     let mut x = Tensor::from_vec(f.plan.clone(), (p, d), dev)?.to_dtype(dt)?;
     let mut vq_loss = Tensor::zeros((), dt, dev)?;
     let mut written = Vec::new();
-    let scale = 1.0 / (a as f64).sqrt();
     for b in cfg.layers[0]..top.cfg.layers {
         if b > cfg.layers[0] {
             let (k, v) = &f.kv[b - cfg.layers[0] - 1];
@@ -384,21 +400,10 @@ pub fn forward(
             x = top.block(b, &x, w, (&k, &v))?;
         }
         let Some(i) = cfg.slot_of(b) else { continue };
-        // Write: U = softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up);
-        // M = g⊙U + (1−g)⊙E.
         let rows = f.prompt[i].len() / d;
-        let hn = norm(&Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?)?;
-        let slots = mem.v(i, "slots");
-        let qw = norm(slots)?.matmul(mem.v(i, "w_qw"))?;
-        let kw = hn.matmul(mem.v(i, "w_kw"))?;
-        let vw = hn.matmul(mem.v(i, "w_vw"))?;
-        let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
-        let u = att.matmul(&vw)?;
-        let g = sigmoid(
-            &u.matmul(mem.v(i, "w_up"))?
-                .broadcast_add(mem.v(i, "b_up"))?,
-        )?;
-        let m = ((&g * &u)? + (g.affine(-1.0, 1.0)? * slots)?)?;
+        let h = Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?;
+        let params = mem.layer(i);
+        let m = write_memory(&params, &h, a)?;
         // R = VQ(M), chunk by chunk.
         let mv: Vec<f32> = m.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let mut codes = vec![0u8; cfg.slots * cfg.chunks()];
@@ -410,18 +415,8 @@ pub fn forward(
             Vq::StraightThrough => (&m + (&r - &m)?.detach())?,
             Vq::Constant => r,
         };
-        // Read: p = softmax(n(x)W_qr (n(M)W_kr)ᵀ/√a); e = pM; h = e + σ(g_o⊙e + b_o)⊙pR;
-        // x ← x + hW_o.
-        let keys = norm(&m)?.matmul(mem.v(i, "w_kr"))?;
-        let q = norm(&x)?.matmul(mem.v(i, "w_qr"))?;
-        let pr = softmax_last(&(q.matmul(&keys.t()?)? * scale)?)?;
-        let e = pr.matmul(&m)?;
-        let go = sigmoid(
-            &e.broadcast_mul(mem.v(i, "g_o"))?
-                .broadcast_add(mem.v(i, "b_o"))?,
-        )?;
-        let h = (&e + (go * pr.matmul(&r)?)?)?;
-        x = (x + h.matmul(mem.v(i, "w_o"))?)?;
+        let keys = read_keys(&params, &m)?;
+        x = read_memory(&params, &x, &m, &keys, &r, a)?;
         written.push(Written { m: mv, codes });
     }
     let logits = top.head(&x)?;
@@ -439,6 +434,65 @@ pub fn forward(
         },
         logits,
     ))
+}
+
+/// One memory layer's parameters as tensors (shapes as in [`MemoryConfig::tensors`]):
+/// what [`write_memory`] and [`read_memory`] take, from the training graph's variables or
+/// from the device path's copies of a bundle.
+pub(crate) struct MemLayer<'a> {
+    pub slots: &'a Tensor,
+    pub w_qw: &'a Tensor,
+    pub w_kw: &'a Tensor,
+    pub w_vw: &'a Tensor,
+    pub w_up: &'a Tensor,
+    pub b_up: &'a Tensor,
+    pub w_qr: &'a Tensor,
+    pub w_kr: &'a Tensor,
+    pub g_o: &'a Tensor,
+    pub b_o: &'a Tensor,
+    pub w_o: &'a Tensor,
+}
+
+/// The write (Eq. 3-4) from the prompt's hidden states `h` (rows × D): U =
+/// softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up); M = g⊙U + (1−g)⊙E.
+pub(crate) fn write_memory(
+    p: &MemLayer<'_>,
+    h: &Tensor,
+    key_dim: usize,
+) -> Result<Tensor, MemoryError> {
+    let scale = 1.0 / (key_dim as f64).sqrt();
+    let hn = norm(h)?;
+    let qw = norm(p.slots)?.matmul(p.w_qw)?;
+    let kw = hn.matmul(p.w_kw)?;
+    let vw = hn.matmul(p.w_vw)?;
+    let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
+    let u = att.matmul(&vw)?;
+    let g = sigmoid(&u.matmul(p.w_up)?.broadcast_add(p.b_up)?)?;
+    Ok(((&g * &u)? + (g.affine(-1.0, 1.0)? * p.slots)?)?)
+}
+
+/// The read keys n(M)·W_kr (S × a), computed once per written M.
+pub(crate) fn read_keys(p: &MemLayer<'_>, m: &Tensor) -> Result<Tensor, MemoryError> {
+    Ok(norm(m)?.matmul(p.w_kr)?)
+}
+
+/// The gated read (Eq. 7) of the plan rows `x` (P × D, or B × P × D with `r` B × S × D):
+/// p = softmax(n(x)W_qr keysᵀ/√a); e = pM; h = e + σ(g_o⊙e + b_o)⊙pR; returns x + hW_o.
+pub(crate) fn read_memory(
+    p: &MemLayer<'_>,
+    x: &Tensor,
+    m: &Tensor,
+    keys: &Tensor,
+    r: &Tensor,
+    key_dim: usize,
+) -> Result<Tensor, MemoryError> {
+    let scale = 1.0 / (key_dim as f64).sqrt();
+    let q = norm(x)?.broadcast_matmul(p.w_qr)?;
+    let pr = softmax_last(&(q.broadcast_matmul(&keys.t()?)? * scale)?)?;
+    let e = pr.broadcast_matmul(m)?;
+    let go = sigmoid(&e.broadcast_mul(p.g_o)?.broadcast_add(p.b_o)?)?;
+    let h = (&e + (go * pr.matmul(r)?)?)?;
+    Ok((x + h.broadcast_matmul(p.w_o)?)?)
 }
 
 fn norm(x: &Tensor) -> Result<Tensor, MemoryError> {

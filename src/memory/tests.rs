@@ -87,7 +87,7 @@ pub(crate) fn tiny_cfg() -> MemoryConfig {
 
 /// Init weights with the zero tensors (w_o, g_o, b_o, b_up) made random, so that the
 /// memory changes the output.
-fn live_weights(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
+pub(crate) fn live_weights(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
     let mut rng = Rng::new(seed ^ 0xABCD);
     init(cfg, seed)
         .into_iter()

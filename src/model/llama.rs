@@ -166,11 +166,11 @@ const MAX_HEAD_DIM: usize = 256;
 
 /// A weight matrix: `rows × cols` blocks at `range` of the mapping.
 #[derive(Debug, Clone)]
-struct Matrix {
-    ty: WeightType,
-    range: Range<usize>,
-    rows: usize,
-    cols: usize,
+pub(crate) struct Matrix {
+    pub ty: WeightType,
+    pub range: Range<usize>,
+    pub rows: usize,
+    pub cols: usize,
 }
 
 struct Layer {
@@ -276,7 +276,7 @@ impl Model {
     ) -> Result<Self, ModelError> {
         let cfg = Config::read(gguf)?;
         let l = Loader { g: gguf };
-        let (d, hd) = (cfg.hidden, cfg.head_dim);
+        let d = cfg.hidden;
         let embed = l.matrix("token_embd.weight", cfg.vocab, d)?;
         let output = match l.info("output.weight") {
             Some(_) => l.matrix("output.weight", cfg.vocab, d)?,
@@ -307,17 +307,7 @@ impl Model {
                 w_down: l.matrix(&n("ffn_down.weight"), d, cfg.ffn)?,
             });
         }
-        // Llama-3 style frequency scaling ships its per-dimension factors as a tensor.
-        let factors = match l.info("rope_freqs.weight") {
-            Some(_) => Some(l.vector("rope_freqs.weight", hd / 2)?),
-            None => None,
-        };
-        let inv_freq = (0..hd / 2)
-            .map(|i| {
-                let f = cfg.rope_base.powf(-((2 * i) as f32) / hd as f32);
-                factors.as_ref().map_or(f, |fs| f / fs[i])
-            })
-            .collect();
+        let inv_freq = l.inv_freq(&cfg)?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.max(1))
             .build()
@@ -639,16 +629,32 @@ impl Model {
 }
 
 /// Reads tensors of a GGUF, checking names, shapes and types.
-struct Loader<'a> {
-    g: &'a GgufFile,
+pub(crate) struct Loader<'a> {
+    pub g: &'a GgufFile,
 }
 
 impl Loader<'_> {
+    /// Inverse rotary frequencies θ_i = base^(−2i/hd), `head_dim / 2` of them; Llama-3
+    /// style frequency scaling ships its per-dimension factors as a tensor.
+    pub fn inv_freq(&self, cfg: &Config) -> Result<Vec<f32>, ModelError> {
+        let hd = cfg.head_dim;
+        let factors = match self.info("rope_freqs.weight") {
+            Some(_) => Some(self.vector("rope_freqs.weight", hd / 2)?),
+            None => None,
+        };
+        Ok((0..hd / 2)
+            .map(|i| {
+                let f = cfg.rope_base.powf(-((2 * i) as f32) / hd as f32);
+                factors.as_ref().map_or(f, |fs| f / fs[i])
+            })
+            .collect())
+    }
+
     fn path(&self) -> String {
         self.g.path().display().to_string()
     }
 
-    fn info(&self, name: &str) -> Option<&TensorInfo> {
+    pub fn info(&self, name: &str) -> Option<&TensorInfo> {
         self.g.content().tensor_infos.get(name)
     }
 
@@ -676,7 +682,7 @@ impl Loader<'_> {
         Ok((info, range))
     }
 
-    fn matrix(&self, name: &str, rows: usize, cols: usize) -> Result<Matrix, ModelError> {
+    pub fn matrix(&self, name: &str, rows: usize, cols: usize) -> Result<Matrix, ModelError> {
         let (info, range) = self.get(name, &[rows, cols])?;
         let ty = WeightType::from_ggml(info.ggml_dtype).ok_or_else(|| ModelError::TensorType {
             path: self.path(),
@@ -692,7 +698,7 @@ impl Loader<'_> {
     }
 
     /// A small F32 vector, copied (norm weights, biases: a few KB each).
-    fn vector(&self, name: &str, len: usize) -> Result<Vec<f32>, ModelError> {
+    pub fn vector(&self, name: &str, len: usize) -> Result<Vec<f32>, ModelError> {
         let (info, range) = self.get(name, &[len])?;
         if info.ggml_dtype != GgmlDType::F32 {
             return Err(ModelError::TensorType {

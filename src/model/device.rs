@@ -1,0 +1,982 @@
+//! The GPU path (docs/device.md): the whole decoder as one device-generic candle forward
+//! (token embedding gather, blocks, final norm, head), with the weights dequantized once
+//! from the mapped GGUF to f16 or bf16 on the device, a preallocated KV cache there, and
+//! the memory module's write and read as the candle functions of `memory::graph`.
+//!
+//! A [`DeviceState`] holds B sequences (1 for greedy, 2 for the contrastive branches)
+//! that always take the same tokens: the prompt runs through all of them at once (so they
+//! share it without a copy), and only the runtime procedure R differs between them. Only
+//! the last row's logits of each sequence come back to the host. The CPU path
+//! (`llama::Model`, our own quantized kernels) is not touched; on candle's CPU device this
+//! forward serves as a check of the GPU code without a GPU (tests/device.rs).
+
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::ops::{rms_norm, softmax_last_dim};
+use candle_nn::rotary_emb::{rope, rope_i};
+
+use super::gguf::GgufFile;
+use super::llama::{Config, Loader, ModelError, RopeStyle};
+use super::quant;
+use crate::memory::graph::{MemLayer, read_keys, read_memory, write_memory};
+use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
+
+/// What can go wrong on the device path.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Memory(#[from] MemoryError),
+    #[error("device: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("device '{0}' is unknown (cpu, cuda or cuda:N)")]
+    Unknown(String),
+    #[error(
+        "this nesypr was built without CUDA: rebuild with `cargo build --release --features cuda` (docs/device.md)"
+    )]
+    NoCuda,
+    #[error("{need} more positions do not fit the device cache ({left} left)")]
+    CacheFull { need: usize, left: usize },
+    #[error("device state: {0}")]
+    Use(String),
+}
+
+/// Where a model runs: our own CPU kernels, or the candle forward on CUDA device N.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Backend {
+    #[default]
+    Cpu,
+    Cuda(usize),
+}
+
+impl std::str::FromStr for Backend {
+    type Err = DeviceError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "cpu" => Ok(Backend::Cpu),
+            "cuda" => Ok(Backend::Cuda(0)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Backend::Cuda)
+                .ok_or_else(|| DeviceError::Unknown(s.to_owned())),
+        }
+    }
+}
+
+impl Backend {
+    /// The candle device of a CUDA backend (an error for `Cpu`, which runs no candle).
+    pub fn device(self) -> Result<Device, DeviceError> {
+        match self {
+            Backend::Cpu => Err(DeviceError::Use(
+                "the cpu backend runs our own kernels, not candle".into(),
+            )),
+            Backend::Cuda(_) if !candle_core::utils::cuda_is_available() => {
+                Err(DeviceError::NoCuda)
+            }
+            Backend::Cuda(n) => Ok(Device::new_cuda(n)?),
+        }
+    }
+}
+
+/// Bytes of device memory in use (total − free, every process), where the device can say.
+pub fn memory_in_use(device: &Device) -> Option<usize> {
+    match device {
+        #[cfg(feature = "cuda")]
+        Device::Cuda(d) => d
+            .cuda_stream()
+            .context()
+            .mem_get_info()
+            .ok()
+            .map(|(free, total)| total - free),
+        _ => None,
+    }
+}
+
+/// One decoder block on the device; matrices as in the GGUF (out × in), q/k/v and
+/// gate/up fused into one matrix each.
+struct Block {
+    attn_norm: Tensor,
+    wqkv: Tensor,
+    bqkv: Option<Tensor>,
+    wo: Tensor,
+    ffn_norm: Tensor,
+    wgu: Tensor,
+    wdown: Tensor,
+}
+
+/// The memory module's parameters on the device, in f32 (its inputs are normalized with
+/// sums of squares, which f16 cannot hold for the residual stream's large entries).
+struct Memory {
+    cfg: MemoryConfig,
+    /// Per layer, in `MemLayer` order.
+    layers: Vec<[Tensor; 11]>,
+    /// The procedure-book C (K × d) and its squared norms (K).
+    book: Tensor,
+    book_sq: Tensor,
+}
+
+impl Memory {
+    fn load(w: &MemoryWeights, dev: &Device) -> Result<Self, DeviceError> {
+        let c = w.config().clone();
+        let (d, a, s) = (c.hidden, c.key_dim, c.slots);
+        let t = |v: &[f32], shape: &[usize]| Tensor::from_slice(v, shape, dev);
+        let mut layers = Vec::with_capacity(c.layers.len());
+        for i in 0..c.layers.len() {
+            let l = w.layer(i);
+            layers.push([
+                t(l.slots, &[s, d])?,
+                t(l.w_qw, &[d, a])?,
+                t(l.w_kw, &[d, a])?,
+                t(l.w_vw, &[d, d])?,
+                t(l.w_up, &[d, d])?,
+                t(l.b_up, &[d])?,
+                t(l.w_qr, &[d, a])?,
+                t(l.w_kr, &[d, a])?,
+                t(l.g_o, &[d])?,
+                t(l.b_o, &[d])?,
+                t(l.w_o, &[d, d])?,
+            ]);
+        }
+        let book = t(w.book(), &[c.units, c.unit_dim])?;
+        let book_sq = book.sqr()?.sum(1)?;
+        Ok(Self {
+            cfg: c,
+            layers,
+            book,
+            book_sq,
+        })
+    }
+
+    fn layer(&self, i: usize) -> MemLayer<'_> {
+        let [
+            slots,
+            w_qw,
+            w_kw,
+            w_vw,
+            w_up,
+            b_up,
+            w_qr,
+            w_kr,
+            g_o,
+            b_o,
+            w_o,
+        ] = &self.layers[i];
+        MemLayer {
+            slots,
+            w_qw,
+            w_kw,
+            w_vw,
+            w_up,
+            b_up,
+            w_qr,
+            w_kr,
+            g_o,
+            b_o,
+            w_o,
+        }
+    }
+
+    /// R (S × D) of the codes of one layer (S × q).
+    fn units(&self, codes: &[u8], dev: &Device) -> Result<Tensor, DeviceError> {
+        let ids: Vec<u32> = codes.iter().map(|&c| c as u32).collect();
+        let ids = Tensor::from_vec(ids, codes.len(), dev)?;
+        Ok(self
+            .book
+            .index_select(&ids, 0)?
+            .reshape((self.cfg.slots, self.cfg.hidden))?)
+    }
+}
+
+/// The decoder (and its memory module, if any) on a device.
+pub struct DeviceModel {
+    cfg: Config,
+    device: Device,
+    dtype: DType,
+    /// vocab × D; also the head when the GGUF ties it.
+    embed: Tensor,
+    /// vocab × D, when the GGUF has its own head.
+    output: Option<Tensor>,
+    out_norm: Tensor,
+    blocks: Vec<Block>,
+    /// Rotary cos and sin of positions 0..positions (positions × hd/2).
+    cos: Tensor,
+    sin: Tensor,
+    memory: Option<Memory>,
+}
+
+impl DeviceModel {
+    /// Dequantizes the decoder of `gguf` (and copies `memory`) to `device`, matrices and
+    /// activations in `dtype` (f16, bf16 or f32), for sequences of up to `positions`.
+    pub fn load(
+        gguf: &GgufFile,
+        memory: Option<&MemoryWeights>,
+        device: &Device,
+        dtype: DType,
+        positions: usize,
+    ) -> Result<Self, DeviceError> {
+        let cfg = Config::read(gguf)?;
+        if let Some(w) = memory {
+            w.config().check(cfg.layers)?;
+            if w.config().hidden != cfg.hidden {
+                return Err(MemoryError::Config(format!(
+                    "memory of hidden size {} on a model of {}",
+                    w.config().hidden,
+                    cfg.hidden
+                ))
+                .into());
+            }
+        }
+        let l = Loader { g: gguf };
+        let (d, qd, kvd) = (cfg.hidden, cfg.q_dim(), cfg.kv_dim());
+        // Rows of several matrices, dequantized into one (Σ rows × cols) tensor.
+        let stack = |names: &[(&str, usize)], cols: usize| -> Result<Tensor, DeviceError> {
+            let rows: usize = names.iter().map(|(_, r)| r).sum();
+            let mut out = vec![0f32; rows * cols];
+            let mut at = 0;
+            for &(name, r) in names {
+                let m = l.matrix(name, r, cols)?;
+                let rb = m.ty.row_bytes(cols);
+                let bytes = &gguf.mmap()[m.range.clone()];
+                for (src, dst) in bytes
+                    .chunks_exact(rb)
+                    .zip(out[at * cols..(at + r) * cols].chunks_exact_mut(cols))
+                {
+                    quant::dequantize_row(m.ty, src, dst);
+                }
+                at += r;
+            }
+            to_device(out, &[rows, cols], device, dtype)
+        };
+        let vector = |name: &str, len: usize| -> Result<Tensor, DeviceError> {
+            to_device(l.vector(name, len)?, &[len], device, dtype)
+        };
+        let mut blocks = Vec::with_capacity(cfg.layers);
+        for i in 0..cfg.layers {
+            let n = |s: &str| format!("blk.{i}.{s}");
+            let bqkv = if cfg.arch == "qwen2" {
+                let mut b = l.vector(&n("attn_q.bias"), qd)?;
+                b.extend(l.vector(&n("attn_k.bias"), kvd)?);
+                b.extend(l.vector(&n("attn_v.bias"), kvd)?);
+                Some(to_device(b, &[qd + 2 * kvd], device, dtype)?)
+            } else {
+                None
+            };
+            let (q, k, v) = (n("attn_q.weight"), n("attn_k.weight"), n("attn_v.weight"));
+            let (g, u) = (n("ffn_gate.weight"), n("ffn_up.weight"));
+            blocks.push(Block {
+                attn_norm: vector(&n("attn_norm.weight"), d)?,
+                wqkv: stack(&[(&q, qd), (&k, kvd), (&v, kvd)], d)?,
+                bqkv,
+                wo: stack(&[(&n("attn_output.weight"), d)], qd)?,
+                ffn_norm: vector(&n("ffn_norm.weight"), d)?,
+                wgu: stack(&[(&g, cfg.ffn), (&u, cfg.ffn)], d)?,
+                wdown: stack(&[(&n("ffn_down.weight"), d)], cfg.ffn)?,
+            });
+        }
+        let embed = stack(&[("token_embd.weight", cfg.vocab)], d)?;
+        let output = match l.info("output.weight") {
+            Some(_) => Some(stack(&[("output.weight", cfg.vocab)], d)?),
+            None => None,
+        };
+        let inv_freq = l.inv_freq(&cfg)?;
+        let h = inv_freq.len();
+        let (mut cos, mut sin) = (Vec::with_capacity(positions * h), Vec::new());
+        sin.reserve(positions * h);
+        for p in 0..positions {
+            for f in &inv_freq {
+                let (s, c) = (p as f32 * f).sin_cos();
+                cos.push(c);
+                sin.push(s);
+            }
+        }
+        Ok(Self {
+            out_norm: vector("output_norm.weight", d)?,
+            cos: to_device(cos, &[positions, h], device, dtype)?,
+            sin: to_device(sin, &[positions, h], device, dtype)?,
+            memory: memory.map(|w| Memory::load(w, device)).transpose()?,
+            cfg,
+            device: device.clone(),
+            dtype,
+            embed,
+            output,
+            blocks,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The longest sequence the rotary tables cover.
+    pub fn positions(&self) -> usize {
+        self.cos.dims()[0]
+    }
+
+    /// A state of `batch` sequences with room for `capacity` positions each (the prefix
+    /// included), and for prompts of up to `max_prompt` memory-writing rows.
+    pub fn state(
+        &self,
+        batch: usize,
+        capacity: usize,
+        max_prompt: usize,
+    ) -> Result<DeviceState, DeviceError> {
+        if batch == 0 || capacity > self.positions() {
+            return Err(DeviceError::Use(format!(
+                "{batch} sequences of {capacity} positions (1.. sequences, at most {})",
+                self.positions()
+            )));
+        }
+        let c = &self.cfg;
+        let kv = || {
+            Tensor::zeros(
+                (batch, c.kv_heads, capacity, c.head_dim),
+                self.dtype,
+                &self.device,
+            )
+        };
+        let mut k = Vec::with_capacity(c.layers);
+        let mut v = Vec::with_capacity(c.layers);
+        for _ in 0..c.layers {
+            k.push(kv()?);
+            v.push(kv()?);
+        }
+        let memory = match &self.memory {
+            None => None,
+            Some(mem) => {
+                let (l, s, d) = (mem.cfg.layers.len(), mem.cfg.slots, mem.cfg.hidden);
+                let z = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &self.device);
+                Some(MemState {
+                    write_from: 0,
+                    plan_start: 0,
+                    prompt: (0..l)
+                        .map(|_| z(&[max_prompt.max(1), d]))
+                        .collect::<Result<_, _>>()?,
+                    seen: 0,
+                    m: Vec::with_capacity(l),
+                    keys: Vec::with_capacity(l),
+                    r: (0..l)
+                        .map(|_| z(&[batch, s, d]))
+                        .collect::<Result<_, _>>()?,
+                    codes: vec![0; l * s * mem.cfg.chunks()],
+                    without_book: false,
+                })
+            }
+        };
+        Ok(DeviceState {
+            batch,
+            capacity,
+            len: 0,
+            k,
+            v,
+            prefix: None,
+            memory,
+            logits: Vec::with_capacity(batch * c.vocab),
+            mask: Vec::new(),
+        })
+    }
+
+    /// Runs `tokens` (the domain knowledge, identical for every task of a domain) once,
+    /// without memory, for states of `batch` sequences to start from.
+    pub fn prefix(&self, tokens: &[u32], batch: usize) -> Result<Arc<DevicePrefix>, DeviceError> {
+        let mut st = self.state(batch, tokens.len().max(1), 1)?;
+        // The domain knowledge neither writes nor reads memory.
+        st.memory = None;
+        st.forward(self, tokens, false)?;
+        Ok(Arc::new(DevicePrefix {
+            tokens: tokens.to_vec(),
+            k: st.k,
+            v: st.v,
+        }))
+    }
+
+    /// The next-token logits (B × vocab, f32) of the last row of each sequence.
+    fn head(&self, x: &Tensor, b: usize, t: usize) -> Result<Tensor, DeviceError> {
+        let d = self.cfg.hidden;
+        let last = x.reshape((b, t, d))?.narrow(1, t - 1, 1)?.reshape((b, d))?;
+        let h = rms_norm(&last, &self.out_norm, self.cfg.rms_eps)?;
+        let w = self.output.as_ref().unwrap_or(&self.embed);
+        Ok(h.matmul(&w.t()?)?.to_dtype(DType::F32)?)
+    }
+}
+
+fn to_device(v: Vec<f32>, shape: &[usize], dev: &Device, dt: DType) -> Result<Tensor, DeviceError> {
+    // Converted on the host: half the bytes cross the bus.
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?
+        .to_dtype(dt)?
+        .to_device(dev)?)
+}
+
+/// The keys and values of a shared prefix, per block (B × KV × len × hd).
+pub struct DevicePrefix {
+    tokens: Vec<u32>,
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl DevicePrefix {
+    pub fn tokens(&self) -> &[u32] {
+        &self.tokens
+    }
+}
+
+/// The memory module's per-plan state: the prompt rows (shared by the sequences), M and
+/// its read keys (shared), and each sequence's R.
+struct MemState {
+    write_from: usize,
+    plan_start: usize,
+    /// Per memory layer: prompt hidden states (max_prompt × D, f32).
+    prompt: Vec<Tensor>,
+    /// Prompt rows stashed so far.
+    seen: usize,
+    m: Vec<Tensor>,
+    keys: Vec<Tensor>,
+    /// Per memory layer: B × S × D.
+    r: Vec<Tensor>,
+    /// R as composed: L_mem × S × q.
+    codes: Vec<u8>,
+    without_book: bool,
+}
+
+/// B sequences on the device that take the same tokens: the KV cache, the memory state,
+/// and the logits of the last forward pass.
+pub struct DeviceState {
+    batch: usize,
+    capacity: usize,
+    len: usize,
+    /// Per block: B × KV × capacity × hd.
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    /// The prefix whose keys and values occupy the first positions.
+    prefix: Option<Arc<DevicePrefix>>,
+    memory: Option<MemState>,
+    logits: Vec<f32>,
+    /// The causal mask of a multi-row forward, rebuilt in place.
+    mask: Vec<f32>,
+}
+
+impl DeviceState {
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Positions left in each sequence.
+    pub fn remaining(&self) -> usize {
+        self.capacity - self.len
+    }
+
+    /// The logits of the last forward pass: `vocab` per sequence, sequence-major.
+    pub fn logits(&self) -> &[f32] {
+        &self.logits
+    }
+
+    /// Starts over from `prefix` (or from nothing). A prefix already in place (the same
+    /// `Arc`) costs nothing: positions before its end are never written again.
+    pub fn reset(&mut self, prefix: Option<&Arc<DevicePrefix>>) -> Result<(), DeviceError> {
+        self.len = 0;
+        self.logits.clear();
+        let Some(p) = prefix else {
+            self.prefix = None;
+            return Ok(());
+        };
+        if p.k.first().is_some_and(|k| k.dims()[0] != self.batch) || p.tokens.len() > self.capacity
+        {
+            return Err(DeviceError::Use(format!(
+                "a prefix of {} positions for another batch size or a smaller cache",
+                p.tokens.len()
+            )));
+        }
+        if !self.prefix.as_ref().is_some_and(|q| Arc::ptr_eq(p, q)) {
+            for (dst, src) in self.k.iter().zip(&p.k).chain(self.v.iter().zip(&p.v)) {
+                dst.slice_set(src, 2, 0)?;
+            }
+            self.prefix = Some(p.clone());
+        }
+        self.len = p.tokens.len();
+        Ok(())
+    }
+
+    /// Reads the prompt: the rows at positions `len..len + prompt.len() − 1` write memory,
+    /// and the last token (the plan marker) is left for [`DeviceState::start`]. With a
+    /// memory module, M and the composed R are then written; [`DeviceState::procedure`]
+    /// gives R's codes for the banks.
+    pub fn prompt(&mut self, model: &DeviceModel, prompt: &[u32]) -> Result<(), DeviceError> {
+        let Some((_, body)) = prompt.split_last() else {
+            return Err(DeviceError::Use("empty prompt".into()));
+        };
+        let (from, start) = (self.len, self.len + body.len());
+        if let Some(ms) = &mut self.memory {
+            let max = ms.prompt[0].dims()[0];
+            if body.is_empty() || body.len() > max {
+                return Err(DeviceError::Use(format!(
+                    "a prompt of {} memory-writing rows (1..={max})",
+                    body.len()
+                )));
+            }
+            ms.write_from = from;
+            ms.plan_start = start;
+            ms.seen = 0;
+            ms.m.clear();
+            ms.keys.clear();
+        }
+        if !body.is_empty() {
+            self.forward(model, body, false)?;
+        }
+        self.compose(model)
+    }
+
+    /// Writes M from the stashed prompt rows, quantizes it into R and gives every
+    /// sequence the composed R.
+    fn compose(&mut self, model: &DeviceModel) -> Result<(), DeviceError> {
+        let (Some(ms), Some(mem)) = (&mut self.memory, &model.memory) else {
+            return Ok(());
+        };
+        let c = &mem.cfg;
+        let (s, q, d) = (c.slots, c.chunks(), c.unit_dim);
+        for i in 0..c.layers.len() {
+            let p = mem.layer(i);
+            let h = ms.prompt[i].narrow(0, 0, ms.seen)?;
+            let m = write_memory(&p, &h, c.key_dim)?;
+            // Nearest unit of every chunk: argmin_k ‖c_k‖² − 2 z·c_k.
+            let z = m.reshape((s * q, d))?;
+            let dist = mem
+                .book_sq
+                .unsqueeze(0)?
+                .broadcast_sub(&(z.matmul(&mem.book.t()?)? * 2.0)?)?;
+            let codes: Vec<u32> = dist.argmin(1)?.to_vec1()?;
+            for (o, &k) in ms.codes[i * s * q..(i + 1) * s * q].iter_mut().zip(&codes) {
+                *o = k as u8;
+            }
+            ms.keys.push(read_keys(&p, &m)?);
+            ms.m.push(m);
+        }
+        for b in 0..self.batch {
+            let codes = ms.codes.clone();
+            Self::set_r(ms, mem, &model.device, b, &codes)?;
+        }
+        Ok(())
+    }
+
+    /// R's codes as the memory composed it (L_mem × S × q, layer-major), after
+    /// [`DeviceState::prompt`].
+    pub fn procedure(&self) -> Option<&[u8]> {
+        self.memory.as_ref().map(|m| m.codes.as_slice())
+    }
+
+    /// Sequence `seq` reads the R of `codes` (L_mem × S × q): R+ or R- of the banks.
+    pub fn set_procedure(
+        &mut self,
+        model: &DeviceModel,
+        seq: usize,
+        codes: &[u8],
+    ) -> Result<(), DeviceError> {
+        let (Some(ms), Some(mem)) = (&mut self.memory, &model.memory) else {
+            return Err(DeviceError::Use("the model has no memory module".into()));
+        };
+        if seq >= self.batch || codes.len() != ms.codes.len() {
+            return Err(DeviceError::Use(format!(
+                "procedure of {} codes for sequence {seq} (want {} for one of {})",
+                codes.len(),
+                ms.codes.len(),
+                self.batch
+            )));
+        }
+        Self::set_r(ms, mem, &model.device, seq, codes)
+    }
+
+    fn set_r(
+        ms: &mut MemState,
+        mem: &Memory,
+        dev: &Device,
+        seq: usize,
+        codes: &[u8],
+    ) -> Result<(), DeviceError> {
+        let per = mem.cfg.slots * mem.cfg.chunks();
+        for (i, r) in ms.r.iter().enumerate() {
+            let units = mem.units(&codes[i * per..(i + 1) * per], dev)?;
+            r.slice_set(&units.unsqueeze(0)?, 0, seq)?;
+        }
+        Ok(())
+    }
+
+    /// "w/o the procedure-book": the reads use M in place of R.
+    pub fn set_without_book(&mut self, on: bool) {
+        if let Some(ms) = &mut self.memory {
+            ms.without_book = on;
+        }
+    }
+
+    /// Runs the plan marker through every sequence: the first logits of the plan.
+    pub fn start(&mut self, model: &DeviceModel, marker: u32) -> Result<(), DeviceError> {
+        self.forward(model, &[marker], true)
+    }
+
+    /// Runs `tokens` through every sequence at the next positions; with `logits`,
+    /// [`DeviceState::logits`] then holds each sequence's next-token logits.
+    pub fn forward(
+        &mut self,
+        model: &DeviceModel,
+        tokens: &[u32],
+        logits: bool,
+    ) -> Result<(), DeviceError> {
+        let c = &model.cfg;
+        let (b, t, pos) = (self.batch, tokens.len(), self.len);
+        if t == 0 {
+            return Err(DeviceError::Use("no tokens".into()));
+        }
+        if t > self.remaining() {
+            return Err(DeviceError::CacheFull {
+                need: t,
+                left: self.remaining(),
+            });
+        }
+        if let Some(&bad) = tokens.iter().find(|&&x| x as usize >= c.vocab) {
+            return Err(ModelError::Token {
+                token: bad,
+                vocab: c.vocab,
+            }
+            .into());
+        }
+        // Rows before the plan marker write memory, the marker and after read it.
+        let reads = match &self.memory {
+            Some(ms) if pos + t <= ms.plan_start => false,
+            Some(ms) if pos >= ms.plan_start => {
+                if ms.m.is_empty() {
+                    return Err(DeviceError::Use(
+                        "plan rows before the prompt was read".into(),
+                    ));
+                }
+                true
+            }
+            Some(_) => {
+                return Err(DeviceError::Use(
+                    "a forward pass across the plan marker".into(),
+                ));
+            }
+            None => false,
+        };
+        let dev = &model.device;
+        let (d, hd, heads, kvh) = (c.hidden, c.head_dim, c.heads, c.kv_heads);
+        let group = heads / kvh;
+        let ids = Tensor::from_slice(tokens, t, dev)?;
+        let mut x = model.embed.index_select(&ids, 0)?; // t × D
+        if b > 1 {
+            x = x
+                .unsqueeze(0)?
+                .broadcast_as((b, t, d))?
+                .contiguous()?
+                .reshape((b * t, d))?;
+        }
+        let cos = model.cos.narrow(0, pos, t)?;
+        let sin = model.sin.narrow(0, pos, t)?;
+        let n = pos + t;
+        let mask = if t > 1 {
+            // Row (g, i) of a KV group attends to positions ≤ pos + i.
+            self.mask.clear();
+            for _ in 0..group {
+                for i in 0..t {
+                    self.mask
+                        .extend((0..n).map(|j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }));
+                }
+            }
+            Some(Tensor::from_slice(&self.mask, (group * t, n), dev)?.to_dtype(model.dtype)?)
+        } else {
+            None
+        };
+        let rope_fn = match c.rope_style {
+            RopeStyle::Interleaved => rope_i,
+            RopeStyle::Halves => rope,
+        };
+        let scale = 1.0 / (hd as f64).sqrt();
+        let (qd, kvd) = (c.q_dim(), c.kv_dim());
+        for (li, blk) in model.blocks.iter().enumerate() {
+            let h = rms_norm(&x, &blk.attn_norm, c.rms_eps)?;
+            let mut qkv = h.matmul(&blk.wqkv.t()?)?; // bt × (qd + 2 kvd)
+            if let Some(bias) = &blk.bqkv {
+                qkv = qkv.broadcast_add(bias)?;
+            }
+            let split = |at: usize, w: usize, hs: usize| -> Result<Tensor, DeviceError> {
+                Ok(qkv
+                    .narrow(1, at, w)?
+                    .reshape((b, t, hs, hd))?
+                    .transpose(1, 2)?
+                    .contiguous()?)
+            };
+            let q = rope_fn(&split(0, qd, heads)?, &cos, &sin)?; // b × H × t × hd
+            let k = rope_fn(&split(qd, kvd, kvh)?, &cos, &sin)?; // b × KV × t × hd
+            let v = split(qd + kvd, kvd, kvh)?;
+            self.k[li].slice_set(&k, 2, pos)?;
+            self.v[li].slice_set(&v, 2, pos)?;
+            let keys = self.k[li].narrow(2, 0, n)?; // b × KV × n × hd
+            let values = self.v[li].narrow(2, 0, n)?;
+            // The heads of a KV group as rows of one product: b × KV × (group·t) × hd.
+            let q = q.reshape((b, kvh, group * t, hd))?;
+            let mut att = (q.matmul(&keys.t()?)? * scale)?;
+            if let Some(m) = &mask {
+                att = att.broadcast_add(m)?;
+            }
+            let att = softmax_last_dim(&att)?;
+            let o = att
+                .matmul(&values)?
+                .reshape((b, heads, t, hd))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b * t, qd))?;
+            x = (x + o.matmul(&blk.wo.t()?)?)?;
+            let h = rms_norm(&x, &blk.ffn_norm, c.rms_eps)?;
+            let gu = h.matmul(&blk.wgu.t()?)?;
+            let a = (gu.narrow(1, 0, c.ffn)?.silu()? * gu.narrow(1, c.ffn, c.ffn)?)?;
+            x = (x + a.matmul(&blk.wdown.t()?)?)?;
+            x = self.memory_layer(model, li, x, b, t, reads)?;
+        }
+        if let Some(ms) = &mut self.memory
+            && !reads
+        {
+            ms.seen += t;
+        }
+        self.len += t;
+        self.logits.clear();
+        if logits {
+            let l = model.head(&x, b, t)?.flatten_all()?.to_vec1::<f32>()?;
+            self.logits.extend_from_slice(&l);
+        }
+        Ok(())
+    }
+
+    /// After block `li`: stashes the prompt rows (writing rows) or reads memory (plan rows).
+    fn memory_layer(
+        &mut self,
+        model: &DeviceModel,
+        li: usize,
+        x: Tensor,
+        b: usize,
+        t: usize,
+        reads: bool,
+    ) -> Result<Tensor, DeviceError> {
+        let (Some(ms), Some(mem)) = (&mut self.memory, &model.memory) else {
+            return Ok(x);
+        };
+        let Some(i) = mem.cfg.slot_of(li) else {
+            return Ok(x);
+        };
+        let d = model.cfg.hidden;
+        if !reads {
+            if self.len >= ms.write_from {
+                // The sequences share the prompt: sequence 0's rows stand for all.
+                let rows = x.narrow(0, 0, t)?.to_dtype(DType::F32)?;
+                ms.prompt[i].slice_set(&rows, 0, ms.seen)?;
+            }
+            return Ok(x);
+        }
+        let p = mem.layer(i);
+        let r = if ms.without_book {
+            ms.m[i]
+                .unsqueeze(0)?
+                .broadcast_as(ms.r[i].shape())?
+                .contiguous()?
+        } else {
+            ms.r[i].clone()
+        };
+        let x32 = x.reshape((b, t, d))?.to_dtype(DType::F32)?;
+        let y = read_memory(&p, &x32, &ms.m[i], &ms.keys[i], &r, mem.cfg.key_dim)?;
+        Ok(y.to_dtype(model.dtype)?.reshape((b * t, d))?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
+    use crate::memory::tests::{VOCAB, live_weights, tiny_cfg, tiny_gguf};
+    use crate::memory::{MemoryHook, MemoryWeights};
+    use crate::model::generate::prefill;
+    use crate::model::kv_cache::KvCache;
+    use crate::model::llama::{Model, Row};
+
+    fn example() -> (Vec<u32>, usize) {
+        let tokens: Vec<u32> = (0..20u32).map(|i| (i * 37 + 5) % VOCAB as u32).collect();
+        (tokens, 13)
+    }
+
+    /// Logits of every plan row on the CPU backbone with `hook` (one row at a time).
+    fn cpu_plan_logits(
+        model: &Model,
+        tokens: &[u32],
+        plan_start: usize,
+        hook: &mut dyn crate::model::llama::BlockHook,
+    ) -> Vec<Vec<f32>> {
+        let mut scratch = model.scratch(16, 1);
+        let mut cache = KvCache::new(model.config(), tokens.len());
+        prefill(model, &mut scratch, &mut cache, &tokens[..plan_start], hook).unwrap();
+        let mut out = Vec::new();
+        for &t in &tokens[plan_start..tokens.len() - 1] {
+            let row = [Row { seq: 0, token: t }];
+            model
+                .forward(&mut scratch, &row, &mut [&mut cache], hook, true)
+                .unwrap();
+            out.push(scratch.logits().to_vec());
+        }
+        out
+    }
+
+    /// The same on the device path, `batch` sequences; plan rows fed `chunk` at a time
+    /// (logits after each chunk's last row).
+    fn device_plan_logits(
+        model: &DeviceModel,
+        tokens: &[u32],
+        plan_start: usize,
+        batch: usize,
+    ) -> (Vec<Vec<f32>>, Vec<u8>) {
+        let mut st = model.state(batch, tokens.len(), 32).unwrap();
+        st.reset(None).unwrap();
+        st.prompt(model, &tokens[..=plan_start]).unwrap();
+        let codes = st.procedure().map(<[u8]>::to_vec).unwrap_or_default();
+        st.start(model, tokens[plan_start]).unwrap();
+        let mut out = vec![st.logits().to_vec()];
+        for &t in &tokens[plan_start + 1..tokens.len() - 1] {
+            st.forward(model, &[t], true).unwrap();
+            out.push(st.logits().to_vec());
+        }
+        (out, codes)
+    }
+
+    fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+        a.iter()
+            .zip(b)
+            .flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs()))
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn device_forward_matches_the_cpu_backbone_and_the_training_graph() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        let t = tiny_gguf(&path, 5);
+        let g = GgufFile::open(&path).unwrap();
+        let model = Model::load(&g, 1).unwrap();
+        let cfg = tiny_cfg();
+        let tensors = live_weights(&cfg, 21);
+        let w = MemoryWeights::from_tensors(cfg.clone(), &tensors).unwrap();
+        let (tokens, start) = example();
+        let dev = DeviceModel::load(&g, Some(&w), &Device::Cpu, DType::F32, 64).unwrap();
+        let plain = DeviceModel::load(&g, None, &Device::Cpu, DType::F32, 64).unwrap();
+
+        let base = cpu_plan_logits(&model, &tokens, start, &mut ());
+        let mut hook = MemoryHook::new(&w, 1, 32);
+        hook.begin(0, 0, start).unwrap();
+        let cpu = cpu_plan_logits(&model, &tokens, start, &mut hook);
+        let (got, codes) = device_plan_logits(&dev, &tokens, start, 1);
+        let (got_plain, _) = device_plan_logits(&plain, &tokens, start, 1);
+        // The backbone quantizes activations to 8 bits, the device path does not: both
+        // the base logits and the memory's effect must agree far beyond that noise.
+        let effect = max_diff(&cpu, &base);
+        assert!(effect > 0.5, "memory effect {effect}");
+        assert!(max_diff(&got_plain, &base) < 0.05 * effect);
+        let err = max_diff(&got, &cpu);
+        assert!(
+            err < 0.05 * effect,
+            "device vs cpu: {err} (effect {effect})"
+        );
+
+        // The codes of R are the training graph's.
+        let mut scratch = model.scratch(16, 1);
+        let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, start).unwrap();
+        let top =
+            FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32).unwrap();
+        let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32).unwrap();
+        let (losses, _) = graph::forward(&top, &vars, &f, Vq::Constant).unwrap();
+        let per = cfg.slots * cfg.chunks();
+        for (i, wr) in losses.written.iter().enumerate() {
+            assert_eq!(wr.codes, codes[i * per..(i + 1) * per], "layer {i}");
+        }
+    }
+
+    #[test]
+    fn branches_share_the_prompt_and_differ_only_in_r() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        tiny_gguf(&path, 7);
+        let g = GgufFile::open(&path).unwrap();
+        let cfg = tiny_cfg();
+        let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 3)).unwrap();
+        let dev = DeviceModel::load(&g, Some(&w), &Device::Cpu, DType::F32, 64).unwrap();
+        let (tokens, start) = example();
+        let (one, codes) = device_plan_logits(&dev, &tokens, start, 1);
+        let (two, codes2) = device_plan_logits(&dev, &tokens, start, 2);
+        assert_eq!(codes, codes2);
+        for (a, b) in one.iter().zip(&two) {
+            let v = a.len();
+            assert!(max_diff(std::slice::from_ref(a), &[b[..v].to_vec()]) < 1e-4);
+            assert!(max_diff(std::slice::from_ref(a), &[b[v..].to_vec()]) < 1e-4);
+        }
+
+        // Another R in sequence 1 changes its logits, not sequence 0's.
+        let mut st = dev.state(2, tokens.len(), 32).unwrap();
+        st.reset(None).unwrap();
+        st.prompt(&dev, &tokens[..=start]).unwrap();
+        let other: Vec<u8> = codes.iter().map(|c| (c + 1) % cfg.units as u8).collect();
+        st.set_procedure(&dev, 1, &other).unwrap();
+        st.start(&dev, tokens[start]).unwrap();
+        let v = VOCAB;
+        let l = st.logits();
+        assert!(max_diff(&[l[..v].to_vec()], &[one[0].clone()]) < 1e-4);
+        assert!(max_diff(&[l[v..].to_vec()], &[one[0].clone()]) > 1e-3);
+        assert!(st.set_procedure(&dev, 2, &other).is_err());
+        assert!(st.set_procedure(&dev, 0, &other[1..]).is_err());
+    }
+
+    #[test]
+    fn a_shared_prefix_equals_recomputing_it_and_bad_use_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        tiny_gguf(&path, 9);
+        let g = GgufFile::open(&path).unwrap();
+        let dev = DeviceModel::load(&g, None, &Device::Cpu, DType::F32, 64).unwrap();
+        let (tokens, _) = example();
+        let mut whole = dev.state(1, 32, 1).unwrap();
+        whole.reset(None).unwrap();
+        whole.forward(&dev, &tokens, true).unwrap();
+        let prefix = dev.prefix(&tokens[..8], 1).unwrap();
+        let mut st = dev.state(1, 32, 1).unwrap();
+        for _ in 0..2 {
+            // The second reset finds the prefix in place.
+            st.reset(Some(&prefix)).unwrap();
+            assert_eq!(st.len(), 8);
+            st.forward(&dev, &tokens[8..], true).unwrap();
+            let e = max_diff(&[st.logits().to_vec()], &[whole.logits().to_vec()]);
+            assert!(e < 1e-4, "{e}");
+        }
+        assert!(matches!(
+            st.forward(&dev, &[0; 13], false),
+            Err(DeviceError::CacheFull { need: 13, left: 12 })
+        ));
+        assert!(st.forward(&dev, &[VOCAB as u32], false).is_err());
+        assert!(
+            st.reset(Some(&dev.prefix(&tokens[..4], 2).unwrap()))
+                .is_err()
+        );
+        assert!(dev.state(1, 65, 1).is_err());
+        assert!("cuda:x".parse::<Backend>().is_err());
+        assert_eq!("cuda:1".parse::<Backend>().unwrap(), Backend::Cuda(1));
+        assert!(Backend::Cpu.device().is_err());
+        #[cfg(not(feature = "cuda"))]
+        assert!(matches!(
+            Backend::Cuda(0).device(),
+            Err(DeviceError::NoCuda)
+        ));
+    }
+}
