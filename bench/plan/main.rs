@@ -10,7 +10,7 @@
 //! runs, beside the paper's device table and Fast Downward's recorded wall times
 //! (bench/results/planner.json).
 //!
-//! Usage: cargo bench --bench plan -- [--device cpu|cuda] [--dtype f16|bf16|f32]
+//! Usage: cargo bench --bench plan -- [--device cpu|cuda|candle-cpu] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
 //!   [--check] [--bundle DIR] [--out FILE]
 
@@ -105,6 +105,9 @@ pub struct Run {
 
 struct Args {
     backend: Backend,
+    /// `--device candle-cpu`: the device path on candle's CPU device (slow), to check the
+    /// GPU code without a GPU.
+    candle_cpu: bool,
     dtype: DType,
     rules: Vec<Rule>,
     every: usize,
@@ -119,6 +122,7 @@ struct Args {
 fn parse() -> Result<Option<Args>> {
     let mut a = Args {
         backend: Backend::Cpu,
+        candle_cpu: false,
         dtype: DType::F16,
         rules: vec![Rule::Greedy, Rule::Contrastive { theta: THETA }],
         every: 9,
@@ -134,7 +138,10 @@ fn parse() -> Result<Option<Args>> {
     while let Some(flag) = it.next() {
         let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
         match flag.as_str() {
-            "--device" => a.backend = value()?.parse()?,
+            "--device" => match value()?.as_str() {
+                "candle-cpu" => a.candle_cpu = true,
+                d => a.backend = d.parse()?,
+            },
             "--dtype" => {
                 a.dtype = match value()?.as_str() {
                     "f16" => DType::F16,
@@ -367,7 +374,7 @@ fn main() -> Result<()> {
     let g = GgufFile::open(&gguf_path)?;
     let tok = Tokenizer::from_gguf(&g)?;
     let w: &MemoryWeights = &bundle.weights;
-    let need_cpu = a.backend == Backend::Cpu || a.check;
+    let need_cpu = (a.backend == Backend::Cpu && !a.candle_cpu) || a.check;
     let mut cpu = if need_cpu {
         let model = Model::load(&g, a.threads)?;
         let scratch = model.scratch(64, 2);
@@ -391,9 +398,13 @@ fn main() -> Result<()> {
     };
     let mut baseline = None;
     let mut gpu = match a.backend {
-        Backend::Cpu => None,
+        Backend::Cpu if !a.candle_cpu => None,
         b => {
-            let dev = b.device()?;
+            let dev = if a.candle_cpu {
+                candle_core::Device::Cpu
+            } else {
+                b.device()?
+            };
             baseline = device::memory_in_use(&dev);
             let model = DeviceModel::load(&g, Some(w), &dev, a.dtype, 4096)?;
             let cap = 4096;
@@ -413,7 +424,7 @@ fn main() -> Result<()> {
         }
     };
     let load_s = load0.elapsed().as_secs_f64();
-    if a.backend == Backend::Cpu && a.rules.iter().any(|r| r.branches() == 2) {
+    if gpu.is_none() && a.rules.iter().any(|r| r.branches() == 2) {
         eprintln!(
             "note: contrastive planning on the CPU path waits for the runtime (issue 7); greedy only"
         );
@@ -542,6 +553,7 @@ fn main() -> Result<()> {
     let run = Run {
         machine: nesypr::train::machine(),
         device: match a.backend {
+            _ if a.candle_cpu => format!("candle-cpu, {:?}", a.dtype),
             Backend::Cpu => format!("cpu, {} threads", a.threads),
             Backend::Cuda(n) => format!("cuda:{n}, {:?}", a.dtype),
         },
