@@ -3,7 +3,7 @@ CARGO ?= cargo
 ASSETS ?= assets
 GGUF := $(ASSETS)/smollm2/SmolLM2-135M-Instruct.Q4_1.gguf
 
-.PHONY: demo test assets build
+.PHONY: demo test assets build bench
 
 ## Fetch assets, build in release, run the main job on the default model.
 demo: assets build
@@ -18,3 +18,10 @@ assets:
 
 build:
 	$(CARGO) build --release
+
+## Per-plan bench on this CPU (a sample: bench/README.md), the backbone beside llama.cpp,
+## then bench/results/plan.md + plan.svg from every recorded per-plan run.
+bench: assets
+	$(CARGO) bench --bench plan -- --device cpu --every 9 --out bench/results/plan-cpu-$$(date -u +%Y-%m-%dT%H%MZ).json
+	bench/backbone/run
+	$(CARGO) bench --bench plan -- --render bench/results/plan-*.json

@@ -3,38 +3,37 @@
 //! write), bank reconstruction (R+ and R-) and decode; in and out tokens; peak resident
 //! memory and, on a GPU, peak device memory; task success. Runs on the CPU backbone
 //! (`--device cpu`, our kernels) or the candle forward on a GPU (`--device cuda`); with
-//! `--check` it also runs the CPU path on every problem and compares the first plan
-//! logits and the plans. Writes one JSON file (machine, commit, date, settings, rows).
+//! `--check` it also runs the CPU path on every problem, compares the plans, and compares
+//! the base model's logits after each whole prompt with the CPU backbone's. Plans go
+//! through `nesypr::runtime` (one runtime per rule, feedback after each plan), so only
+//! the suites the bundle was trained on run. Writes one JSON file (machine, commit, date, settings, rows).
 //!
 //! `--render A.json B.json …` writes bench/results/plan.md and plan.svg from recorded
 //! runs, beside the paper's device table and Fast Downward's recorded wall times
 //! (bench/results/planner.json).
 //!
-//! Usage: cargo bench --bench plan -- [--device cpu|cuda|candle-cpu] [--dtype f16|bf16|f32]
+//! Usage: cargo bench --bench plan -- [--device cpu|cuda] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
 //!   [--check] [--bundle DIR] [--out FILE]
 
 mod render;
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use candle_core::DType;
-use nesypr::bank::{Banks, DEFAULT_THRESHOLD, Gram, Polarity, Reconstruction, Shape};
 use nesypr::bundle::Bundle;
-use nesypr::decode::{Decoder, DeviceBranches, Rule, THETA};
-use nesypr::memory::{MemoryHook, MemoryWeights};
-use nesypr::model::device::{self, Backend, DeviceModel, DevicePrefix, DeviceState};
-use nesypr::model::generate::{Stop, prefill};
+use nesypr::decode::{Ablation, Rule, THETA};
+use nesypr::model::device::{self, Backend, DeviceModel};
+use nesypr::model::generate::prefill;
 use nesypr::model::gguf::GgufFile;
-use nesypr::model::kv_cache::{KvCache, Prefix};
-use nesypr::model::llama::{Model, Row, Scratch};
-use nesypr::model::tokenizer::Tokenizer;
-use nesypr::pddl::{Domain, GroundTask, Problem};
+use nesypr::model::kv_cache::KvCache;
+use nesypr::model::llama::{Model, Scratch};
+use nesypr::pddl::{Domain, Problem};
 use nesypr::prompt::{self, View};
-use nesypr::train::score::judge;
+use nesypr::runtime::{Runtime, RuntimeOptions};
+use nesypr::train::TrainConfig;
 use serde::Serialize;
 
 /// The suites: name, domain file and test folder under the assets.
@@ -61,24 +60,26 @@ const SUITES: [(&str, &str, &str); 4] = [
     ),
 ];
 const MAX_TOKENS: usize = 96;
-const MAX_PROMPT: usize = 2048;
 
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 pub struct PlanRow {
     pub suite: String,
     pub problem: String,
     pub rule: String,
+    pub ground_s: f64,
     pub prefill_s: f64,
     pub reconstruct_s: f64,
     pub decode_s: f64,
     pub total_s: f64,
     pub in_tokens: usize,
     pub out_tokens: usize,
-    pub forwards: usize,
+    /// Branches decoded (the CPU runtime runs one while R+ = R-).
+    pub branches: usize,
     pub success: bool,
     /// With --check: the CPU path's plan is the same token for token.
     pub same_plan_as_cpu: Option<bool>,
-    /// With --check: max |Δ| and ‖Δ‖/‖cpu‖ of the first plan logits against the CPU's.
+    /// With --check: max |Δ| and ‖Δ‖/‖cpu‖ of the base model's logits after the whole
+    /// prompt (no memory) against the CPU backbone's, the logit range, the same argmax.
     pub logits_max_abs: Option<f32>,
     pub logits_rel_norm: Option<f32>,
     pub logits_range: Option<f32>,
@@ -105,9 +106,6 @@ pub struct Run {
 
 struct Args {
     backend: Backend,
-    /// `--device candle-cpu`: the device path on candle's CPU device (slow), to check the
-    /// GPU code without a GPU.
-    candle_cpu: bool,
     dtype: DType,
     rules: Vec<Rule>,
     every: usize,
@@ -122,7 +120,6 @@ struct Args {
 fn parse() -> Result<Option<Args>> {
     let mut a = Args {
         backend: Backend::Cpu,
-        candle_cpu: false,
         dtype: DType::F16,
         rules: vec![Rule::Greedy, Rule::Contrastive { theta: THETA }],
         every: 9,
@@ -138,10 +135,7 @@ fn parse() -> Result<Option<Args>> {
     while let Some(flag) = it.next() {
         let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
         match flag.as_str() {
-            "--device" => match value()?.as_str() {
-                "candle-cpu" => a.candle_cpu = true,
-                d => a.backend = d.parse()?,
-            },
+            "--device" => a.backend = value()?.parse()?,
             "--dtype" => {
                 a.dtype = match value()?.as_str() {
                     "f16" => DType::F16,
@@ -175,130 +169,6 @@ fn parse() -> Result<Option<Args>> {
         return Ok(None);
     }
     Ok(Some(a))
-}
-
-/// The CPU path: the backbone, the memory hook, caches sharing the domain prefix.
-struct Cpu<'w> {
-    model: Model,
-    scratch: Scratch,
-    hook: MemoryHook<'w>,
-}
-
-impl Cpu<'_> {
-    /// Greedy plan (the `without-cp` rule: banks unused).
-    fn plan(&mut self, prefix: &Arc<Prefix>, task: &[u32], stop: &Stop) -> Result<Timed> {
-        let (from, n) = (prefix.len(), task.len());
-        let t0 = Instant::now();
-        let mut cache =
-            KvCache::with_prefix(self.model.config(), prefix.clone(), n + MAX_TOKENS + 1);
-        self.hook.begin(0, from, from + n - 1)?;
-        prefill(
-            &self.model,
-            &mut self.scratch,
-            &mut cache,
-            &task[..n - 1],
-            &mut self.hook,
-        )?;
-        let t1 = Instant::now();
-        let row = [Row {
-            seq: 0,
-            token: task[n - 1],
-        }];
-        self.model.forward(
-            &mut self.scratch,
-            &row,
-            &mut [&mut cache],
-            &mut self.hook,
-            true,
-        )?;
-        let first = self.scratch.logits().to_vec();
-        let mut dec = Decoder::new(Rule::Greedy, self.model.config().vocab, MAX_TOKENS);
-        let d = dec.run(
-            &self.model,
-            &mut self.scratch,
-            &mut [&mut cache],
-            &mut self.hook,
-            None,
-            stop,
-        )?;
-        self.hook.check()?;
-        let t2 = Instant::now();
-        Ok(Timed {
-            tokens: d.tokens,
-            forwards: d.forwards + 1,
-            prefill_s: (t1 - t0).as_secs_f64(),
-            reconstruct_s: 0.0,
-            decode_s: (t2 - t1).as_secs_f64(),
-            first,
-        })
-    }
-}
-
-/// The device path: a state and a domain prefix per batch size (1 greedy, 2 contrastive).
-struct Gpu {
-    model: DeviceModel,
-    states: [DeviceState; 2],
-    prefixes: [Option<Arc<DevicePrefix>>; 2],
-    banks: Banks,
-    recon: Reconstruction,
-    peak: usize,
-}
-
-struct Timed {
-    tokens: Vec<u32>,
-    forwards: usize,
-    prefill_s: f64,
-    reconstruct_s: f64,
-    decode_s: f64,
-    first: Vec<f32>,
-}
-
-impl Gpu {
-    fn set_prefix(&mut self, tokens: &[u32]) -> Result<()> {
-        for b in 0..2 {
-            self.prefixes[b] = Some(self.model.prefix(tokens, b + 1)?);
-        }
-        Ok(())
-    }
-
-    fn plan(&mut self, rule: Rule, task: &[u32], stop: &Stop) -> Result<Timed> {
-        let b = rule.branches();
-        let st = &mut self.states[b - 1];
-        let t0 = Instant::now();
-        st.reset(self.prefixes[b - 1].as_ref())?;
-        st.prompt(&self.model, task)?;
-        let t1 = Instant::now();
-        if b == 2 {
-            let codes = st.procedure().context("the bundle has memory")?;
-            self.banks.reconstruct(codes, &mut self.recon)?;
-            st.set_procedure(&self.model, 0, self.recon.procedure(Polarity::Plus))?;
-            st.set_procedure(&self.model, 1, self.recon.procedure(Polarity::Minus))?;
-        }
-        let t2 = Instant::now();
-        st.start(&self.model, task[task.len() - 1])?;
-        let first = st.logits()[..self.model.config().vocab].to_vec();
-        let mut dec = Decoder::new(rule, self.model.config().vocab, MAX_TOKENS);
-        let d = dec.run_on(
-            &mut DeviceBranches {
-                model: &self.model,
-                state: st,
-            },
-            None,
-            stop,
-        )?;
-        let t3 = Instant::now();
-        if let Some(m) = device::memory_in_use(self.model.device()) {
-            self.peak = self.peak.max(m);
-        }
-        Ok(Timed {
-            tokens: d.tokens,
-            forwards: d.forwards + 1,
-            prefill_s: (t1 - t0).as_secs_f64(),
-            reconstruct_s: (t2 - t1).as_secs_f64(),
-            decode_s: (t3 - t2).as_secs_f64(),
-            first,
-        })
-    }
 }
 
 fn rule_name(r: Rule) -> &'static str {
@@ -367,171 +237,150 @@ fn compare(cpu: &[f32], dev: &[f32]) -> (f32, f32, f32, bool) {
     (max, (dn / cn).sqrt() as f32, hi - lo, am(cpu) == am(dev))
 }
 
+/// The base model's next-token logits after `prompt` on both paths (no memory): the
+/// tolerance check of the device forward.
+struct LogitsCheck {
+    model: Model,
+    scratch: Scratch,
+    dev: DeviceModel,
+}
+
+impl LogitsCheck {
+    fn compare(&mut self, prompt: &[u32]) -> Result<(f32, f32, f32, bool)> {
+        let mut cache = KvCache::new(self.model.config(), prompt.len());
+        prefill(&self.model, &mut self.scratch, &mut cache, prompt, &mut ())?;
+        let cpu = self.scratch.logits().to_vec();
+        let mut st = self.dev.state(1, prompt.len() + 1, 1)?;
+        st.reset(None)?;
+        st.forward(&self.dev, prompt, true)?;
+        Ok(compare(&cpu, st.logits()))
+    }
+}
+
+fn runtime(a: &Args, device: Backend, ablation: Ablation) -> Result<Runtime> {
+    let opts = RuntimeOptions {
+        ablation,
+        threads: a.threads,
+        max_plan_tokens: MAX_TOKENS,
+        device,
+        device_dtype: a.dtype,
+        ..RuntimeOptions::default()
+    };
+    Ok(Runtime::open(&a.bundle, opts)?)
+}
+
 fn main() -> Result<()> {
     let Some(a) = parse()? else { return Ok(()) };
     let load0 = Instant::now();
-    let (bundle, gguf_path) = Bundle::open(&a.bundle, None)?;
-    let g = GgufFile::open(&gguf_path)?;
-    let tok = Tokenizer::from_gguf(&g)?;
-    let w: &MemoryWeights = &bundle.weights;
-    let need_cpu = (a.backend == Backend::Cpu && !a.candle_cpu) || a.check;
-    let mut cpu = if need_cpu {
-        let model = Model::load(&g, a.threads)?;
-        let scratch = model.scratch(64, 2);
-        Some(Cpu {
-            model,
-            scratch,
-            hook: MemoryHook::new(w, 2, MAX_PROMPT),
-        })
-    } else {
-        None
-    };
-    let mc = w.config();
-    let shape = Shape {
-        units: mc.units,
-        unit_dim: mc.unit_dim,
-        chunks: mc.chunks(),
-        slots: mc.slots,
-        layers: mc.layers.len(),
-        capacity_plus: 256,
-        capacity_minus: 256,
-    };
+    let bundle = Bundle::open(&a.bundle, None)?.0;
+    let gguf = GgufFile::open(&nesypr::assets::default_gguf())?;
     let mut baseline = None;
-    let mut gpu = match a.backend {
-        Backend::Cpu if !a.candle_cpu => None,
+    let dev = match a.backend {
+        Backend::Cpu => None,
         b => {
-            let dev = if a.candle_cpu {
-                candle_core::Device::Cpu
-            } else {
-                b.device()?
-            };
-            baseline = device::memory_in_use(&dev);
-            let model = DeviceModel::load(&g, Some(w), &dev, a.dtype, 4096)?;
-            let cap = 4096;
-            let states = [
-                model.state(1, cap, MAX_PROMPT)?,
-                model.state(2, cap, MAX_PROMPT)?,
-            ];
-            let gram = Gram::from_book(w.book(), mc.units, mc.unit_dim)?;
-            Some(Gpu {
-                banks: Banks::in_memory(shape, gram, DEFAULT_THRESHOLD)?,
-                recon: Reconstruction::new(&shape),
+            let d = b.device()?;
+            baseline = device::memory_in_use(&d);
+            Some(d)
+        }
+    };
+    let mut check = match (&dev, a.check) {
+        (Some(d), true) => {
+            let model = Model::load(&gguf, a.threads)?;
+            Some(LogitsCheck {
+                scratch: model.scratch(64, 1),
                 model,
-                states,
-                prefixes: [None, None],
-                peak: 0,
+                dev: DeviceModel::load(&gguf, None, d, a.dtype, 4096)?,
             })
         }
+        _ => None,
     };
+    let cfg: TrainConfig = toml::from_str(&bundle.manifest.training.config)?;
     let load_s = load0.elapsed().as_secs_f64();
-    if gpu.is_none() && a.rules.iter().any(|r| r.branches() == 2) {
-        eprintln!(
-            "note: contrastive planning on the CPU path waits for the runtime (issue 7); greedy only"
-        );
-    }
-    let stop = Stop {
-        max_tokens: MAX_TOKENS,
-        tokens: tok.control_tokens().to_vec(),
-    };
     let load_avg = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let mut peak = 0usize;
     let mut rows = Vec::new();
-    for (suite, domain_file, folder) in SUITES {
-        if !a.suites.iter().any(|s| s == suite) {
-            continue;
-        }
-        let domain = Domain::from_file(&nesypr::assets::dir().join(domain_file))?;
-        let prefix_tokens = tok.encode(&prompt::domain_part(&domain))?;
-        let cpu_prefix = match &mut cpu {
-            Some(c) => {
-                let mut cache = KvCache::new(c.model.config(), prefix_tokens.len());
-                prefill(
-                    &c.model,
-                    &mut c.scratch,
-                    &mut cache,
-                    &prefix_tokens,
-                    &mut (),
-                )?;
-                Some(cache.freeze())
-            }
-            None => None,
+    for &rule in &a.rules {
+        let ablation = match rule {
+            Rule::Greedy => Ablation::WithoutCp,
+            Rule::Contrastive { .. } => Ablation::Full,
         };
-        if let Some(gp) = &mut gpu {
-            gp.set_prefix(&prefix_tokens)?;
-        }
-        let mut files = problems(folder, a.every)?;
-        if let Some(l) = a.limit {
-            files.truncate(l);
-        }
-        for file in files {
-            let root = nesypr::assets::dir();
-            let name = file
-                .strip_prefix(&root)
-                .unwrap_or(&file)
-                .display()
-                .to_string();
-            let p = Problem::from_file(&file, &domain)?;
-            let task = GroundTask::new(&domain, &p)?;
-            let task_tokens = tok.encode(&prompt::task_part(&domain, &p, &View::default()))?;
-            for &rule in &a.rules {
-                let cpu_run = match (&mut cpu, &cpu_prefix) {
-                    (Some(c), Some(pre)) if rule == Rule::Greedy => {
-                        Some(c.plan(pre, &task_tokens, &stop)?)
+        // A fresh runtime per rule: empty banks, filled by feedback as the tasks go by.
+        let mut rt = runtime(&a, a.backend, ablation)?;
+        let mut cpu = match (&dev, a.check) {
+            (Some(_), true) => Some(runtime(&a, Backend::Cpu, ablation)?),
+            _ => None,
+        };
+        for (suite, domain_file, folder) in SUITES {
+            if !a.suites.iter().any(|s| s == suite) {
+                continue;
+            }
+            if !cfg.domains.iter().any(|d| d.domain == domain_file) {
+                eprintln!("{suite}: the bundle was not trained on {domain_file}; skipped");
+                continue;
+            }
+            let domain = Domain::from_file(&nesypr::assets::dir().join(domain_file))?;
+            let prefix = rt.tokenizer().encode(&prompt::domain_part(&domain))?;
+            let mut files = problems(folder, a.every)?;
+            if let Some(l) = a.limit {
+                files.truncate(l);
+            }
+            for (id, file) in files.iter().enumerate() {
+                let root = nesypr::assets::dir();
+                let name = file
+                    .strip_prefix(&root)
+                    .unwrap_or(file)
+                    .display()
+                    .to_string();
+                let p = Problem::from_file(file, &domain)?;
+                let out = rt.plan(id as u64, &domain, &p)?;
+                rt.feedback(id as u64, out.success())?;
+                if let Some(d) = &dev
+                    && let Some(m) = device::memory_in_use(d)
+                {
+                    peak = peak.max(m);
+                }
+                let cpu_out = match &mut cpu {
+                    Some(c) => {
+                        let o = c.plan(id as u64, &domain, &p)?;
+                        c.feedback(id as u64, o.success())?;
+                        Some(o)
+                    }
+                    None => None,
+                };
+                let cmp = match &mut check {
+                    Some(c) if rule == a.rules[0] => {
+                        let task = rt.tokenizer().encode(&prompt::task_part(
+                            &domain,
+                            &p,
+                            &View::default(),
+                        ))?;
+                        let whole: Vec<u32> = prefix.iter().chain(&task).copied().collect();
+                        Some(c.compare(&whole)?)
                     }
                     _ => None,
                 };
-                let row = match &mut gpu {
-                    Some(gp) => {
-                        let t = gp.plan(rule, &task_tokens, &stop)?;
-                        let text = tok.decode(&t.tokens)?;
-                        let (success, ..) = judge(&task, &text);
-                        let cmp = cpu_run.as_ref().map(|c| compare(&c.first, &t.first));
-                        PlanRow {
-                            suite: suite.into(),
-                            problem: name.clone(),
-                            rule: rule_name(rule).into(),
-                            prefill_s: t.prefill_s,
-                            reconstruct_s: t.reconstruct_s,
-                            decode_s: t.decode_s,
-                            total_s: t.prefill_s + t.reconstruct_s + t.decode_s,
-                            in_tokens: task_tokens.len(),
-                            out_tokens: t.tokens.len(),
-                            forwards: t.forwards,
-                            success,
-                            same_plan_as_cpu: cpu_run.as_ref().map(|c| c.tokens == t.tokens),
-                            logits_max_abs: cmp.map(|c| c.0),
-                            logits_rel_norm: cmp.map(|c| c.1),
-                            logits_range: cmp.map(|c| c.2),
-                            same_first_token: cmp.map(|c| c.3),
-                        }
-                    }
-                    None => {
-                        let Some(c) = cpu_run else {
-                            continue;
-                        };
-                        let text = tok.decode(&c.tokens)?;
-                        let (success, ..) = judge(&task, &text);
-                        PlanRow {
-                            suite: suite.into(),
-                            problem: name.clone(),
-                            rule: rule_name(rule).into(),
-                            prefill_s: c.prefill_s,
-                            reconstruct_s: 0.0,
-                            decode_s: c.decode_s,
-                            total_s: c.prefill_s + c.decode_s,
-                            in_tokens: task_tokens.len(),
-                            out_tokens: c.tokens.len(),
-                            forwards: c.forwards,
-                            success,
-                            same_plan_as_cpu: None,
-                            logits_max_abs: None,
-                            logits_rel_norm: None,
-                            logits_range: None,
-                            same_first_token: None,
-                        }
-                    }
+                let l = out.latency;
+                let row = PlanRow {
+                    suite: suite.into(),
+                    problem: name,
+                    rule: rule_name(rule).into(),
+                    ground_s: l.ground.as_secs_f64(),
+                    prefill_s: l.prefill.as_secs_f64(),
+                    reconstruct_s: l.reconstruct.as_secs_f64(),
+                    decode_s: l.decode.as_secs_f64(),
+                    total_s: l.total().as_secs_f64(),
+                    in_tokens: out.tokens_in,
+                    out_tokens: out.tokens_out,
+                    branches: out.branches,
+                    success: out.success(),
+                    same_plan_as_cpu: cpu_out.as_ref().map(|c| c.text == out.text),
+                    logits_max_abs: cmp.map(|c| c.0),
+                    logits_rel_norm: cmp.map(|c| c.1),
+                    logits_range: cmp.map(|c| c.2),
+                    same_first_token: cmp.map(|c| c.3),
                 };
                 eprintln!(
-                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1}, banks {:.2}, decode {:.1}) {} in / {} out{}{}",
+                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1}, banks {:.2}, decode {:.1}) {} in / {} out, {} branch(es){}{}",
                     row.problem,
                     row.rule,
                     row.total_s * 1e3,
@@ -540,10 +389,12 @@ fn main() -> Result<()> {
                     row.decode_s * 1e3,
                     row.in_tokens,
                     row.out_tokens,
+                    row.branches,
                     if row.success { " solved" } else { "" },
                     row.same_plan_as_cpu.map_or(String::new(), |s| format!(
-                        " same-as-cpu={s} Δmax={:.3}",
-                        row.logits_max_abs.unwrap_or(0.0)
+                        " same-as-cpu={s}{}",
+                        row.logits_max_abs
+                            .map_or(String::new(), |m| format!(" Δmax={m:.3}"))
                     )),
                 );
                 rows.push(row);
@@ -553,7 +404,6 @@ fn main() -> Result<()> {
     let run = Run {
         machine: nesypr::train::machine(),
         device: match a.backend {
-            _ if a.candle_cpu => format!("candle-cpu, {:?}", a.dtype),
             Backend::Cpu => format!("cpu, {} threads", a.threads),
             Backend::Cuda(n) => format!("cuda:{n}, {:?}", a.dtype),
         },
@@ -561,16 +411,16 @@ fn main() -> Result<()> {
         date: render::now_utc(),
         load_average_at_start: load_avg.trim().to_string(),
         settings: format!(
-            "every {}th test problem (sorted by path){}, mode none, max {MAX_TOKENS} tokens, rules {:?}, empty banks (capacity 256, υ {DEFAULT_THRESHOLD})",
+            "every {}th test problem (sorted by path){}, one runtime per rule with feedback from the validator after each plan (banks in memory, start empty), mode none, max {MAX_TOKENS} tokens, rules {:?}",
             a.every,
             a.limit
                 .map_or(String::new(), |l| format!(", at most {l} per suite")),
             a.rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>(),
         ),
-        bundle: format!("models/minecraft ({})", bundle.manifest.fingerprint),
+        bundle: format!("{} ({})", a.bundle.display(), bundle.manifest.fingerprint),
         peak_rss_mb: peak_rss_mb(),
         device_baseline_mb: baseline.map(|b| b as f64 / 1048576.0),
-        device_memory_mb: gpu.as_ref().map(|g| g.peak as f64 / 1048576.0),
+        device_memory_mb: dev.as_ref().map(|_| peak as f64 / 1048576.0),
         load_s,
         rows,
     };

@@ -877,7 +877,7 @@ mod tests {
 
         let base = cpu_plan_logits(&model, &tokens, start, &mut ());
         let mut hook = MemoryHook::new(&w, 1, 32);
-        hook.begin(0, 0, start).unwrap();
+        hook.begin(0, start).unwrap();
         let cpu = cpu_plan_logits(&model, &tokens, start, &mut hook);
         let (got, codes) = device_plan_logits(&dev, &tokens, start, 1);
         let (got_plain, _) = device_plan_logits(&plain, &tokens, start, 1);
