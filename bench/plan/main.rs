@@ -159,7 +159,7 @@ fn parse() -> Result<Option<Args>> {
             "--check" => a.check = true,
             "--out" => a.out = Some(value()?.into()),
             "--bundle" => a.bundle = value()?.into(),
-            "--render" => render.extend(it.by_ref().map(PathBuf::from)),
+            "--render" => render.extend(it.by_ref().filter(|f| f != "--bench").map(PathBuf::from)),
             "--bench" => {}
             _ => bail!("unknown flag {flag} (see the doc comment of bench/plan/main.rs)"),
         }
