@@ -175,6 +175,10 @@ enum Command {
         feedback: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Where the model runs: cpu (our kernels) or cuda[:N] (a build with --features
+        /// cuda; docs/device.md).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// The planning daemon: serves plans and takes feedback over iceoryx2 shared memory
     /// (docs/ipc.md) until SIGTERM or SIGINT.
@@ -440,6 +444,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             max_actions,
             feedback,
             threads,
+            device,
         } => {
             let d = pddl::Domain::from_file(&domain)?;
             let p = pddl::Problem::from_file(&problem, &d)?;
@@ -451,6 +456,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 threads,
                 max_plan_tokens: max_tokens,
                 max_actions,
+                device: device.parse()?,
                 ..runtime::RuntimeOptions::default()
             };
             let opened = std::time::Instant::now();

@@ -23,10 +23,11 @@ use crate::bank::{
 };
 use crate::bundle::{Bundle, BundleError};
 use crate::decode::{
-    Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, End, Mode, Procedure,
-    Rule,
+    Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, DeviceBranches, End,
+    Mode, Procedure, Rule,
 };
 use crate::memory::{MemoryError, MemoryHook, MemoryWeights};
+use crate::model::device::{Backend, DeviceError, DeviceModel, DevicePrefix, DeviceState};
 use crate::model::generate::{Stop, prefill};
 use crate::model::gguf::{GgufError, GgufFile};
 use crate::model::kv_cache::{KvCache, Prefix};
@@ -67,6 +68,8 @@ pub enum RuntimeError {
         #[source]
         source: GroundError,
     },
+    #[error(transparent)]
+    Device(#[from] DeviceError),
     #[error("{bundle}: {source}")]
     Domains {
         bundle: PathBuf,
@@ -127,6 +130,11 @@ pub struct RuntimeOptions {
     pub bank_capacity: usize,
     /// Plans kept waiting for their feedback (the oldest is forgotten first).
     pub pending: usize,
+    /// Where the model runs: our CPU kernels, or the candle forward on a GPU
+    /// (docs/device.md; needs a build with `--features cuda`).
+    pub device: Backend,
+    /// The GPU path's weight and activation type (f16, bf16 or f32).
+    pub device_dtype: candle_core::DType,
 }
 
 impl Default for RuntimeOptions {
@@ -143,6 +151,8 @@ impl Default for RuntimeOptions {
             max_task_tokens: 1024,
             bank_capacity: DEFAULT_BANK_CAPACITY,
             pending: 64,
+            device: Backend::Cpu,
+            device_dtype: candle_core::DType::F16,
         }
     }
 }
@@ -257,6 +267,16 @@ pub struct Runtime {
     contrastive: Decoder,
     stop: Stop,
     end: u32,
+    /// The GPU path, when `opts.device` is one.
+    gpu: Option<Gpu>,
+}
+
+/// The model on a GPU: one state of the ablation's branches (they take the prompt
+/// together), and each domain's prefix there, in `Runtime::domains` order.
+struct Gpu {
+    model: DeviceModel,
+    state: DeviceState,
+    prefixes: Vec<Arc<DevicePrefix>>,
 }
 
 /// The bundle's fingerprint as bytes (bank files are tied to it).
@@ -381,7 +401,7 @@ impl Runtime {
         }
         let weights = Arc::new(bundle.weights);
         let hook = (!opts.without_memory).then(|| {
-            let mut h = MemoryHook::new(weights, branches, opts.max_task_tokens);
+            let mut h = MemoryHook::new(weights.clone(), branches, opts.max_task_tokens);
             h.without_book(opts.without_book);
             h
         });
@@ -414,7 +434,27 @@ impl Runtime {
             max_tokens: opts.max_plan_tokens,
             tokens: tok.control_tokens().to_vec(),
         };
+        let gpu = match opts.device {
+            Backend::Cpu => None,
+            b => {
+                let memory = (!opts.without_memory).then_some(weights.as_ref());
+                let model =
+                    DeviceModel::load(&gguf, memory, &b.device()?, opts.device_dtype, context)?;
+                let mut state = model.state(branches, context, opts.max_task_tokens)?;
+                state.set_without_book(opts.without_book);
+                let prefixes = domains
+                    .iter()
+                    .map(|d| model.prefix(d.prefix.tokens(), branches))
+                    .collect::<Result<_, _>>()?;
+                Some(Gpu {
+                    model,
+                    state,
+                    prefixes,
+                })
+            }
+        };
         Ok(Self {
+            gpu,
             scratch: model.scratch(64, branches),
             pending: Pending::new(&shape, opts.pending),
             rec: Reconstruction::new(&shape),
@@ -457,10 +497,9 @@ impl Runtime {
     ) -> Result<PlanOutcome, RuntimeError> {
         let t0 = Instant::now();
         let knowledge = prompt::domain_part(domain);
-        let known = self
-            .domains
-            .iter()
-            .find(|d| d.knowledge == knowledge)
+        let di = self.domains.iter().position(|d| d.knowledge == knowledge);
+        let known = di
+            .map(|i| &self.domains[i])
             .ok_or_else(|| RuntimeError::UnknownDomain {
                 name: domain.name.clone(),
                 known: self
@@ -491,6 +530,10 @@ impl Runtime {
             });
         }
         let t1 = Instant::now();
+        if self.gpu.is_some() {
+            let di = di.unwrap_or(0);
+            return self.plan_on_device(task_id, di, &task, &tokens, constraint.as_mut(), [t0, t1]);
+        }
 
         // The task's rows once, as sequence 0, after the domain's cached prefix; they write M.
         let (body, marker) = tokens.split_at(tokens.len() - 1);
@@ -604,6 +647,90 @@ impl Runtime {
                 decode: t5 - t4,
             },
             tokens_in: w0 + tokens.len(),
+            tokens_out: d.tokens.len(),
+            forced: d.forced,
+            matched,
+            branches,
+            end: d.stop,
+        })
+    }
+
+    /// [`Runtime::plan`] on the GPU path, from the task's prompt tokens on: the branches
+    /// take the prompt together (so both run even when R+ = R-: CP over equal logits is
+    /// greedy decoding, and a second row costs little on a GPU).
+    fn plan_on_device(
+        &mut self,
+        task_id: TaskId,
+        di: usize,
+        task: &GroundTask,
+        tokens: &[u32],
+        constraint: Option<&mut Constraint>,
+        [t0, t1]: [Instant; 2],
+    ) -> Result<PlanOutcome, RuntimeError> {
+        let Some(g) = self.gpu.as_mut() else {
+            return Err(RuntimeError::Options("no GPU path".into()));
+        };
+        g.state.reset(Some(&g.prefixes[di]))?;
+        g.state.prompt(&g.model, tokens)?;
+        let t2 = Instant::now();
+        let ablation = self.opts.ablation.branches();
+        let codes = g.state.procedure().map(<[u8]>::to_vec);
+        let matched = match &codes {
+            Some(codes) => {
+                self.banks.reconstruct(codes, &mut self.rec)?;
+                for (seq, &p) in ablation.iter().enumerate() {
+                    let polarity = match p {
+                        Procedure::Composed => continue,
+                        Procedure::Plus => Polarity::Plus,
+                        Procedure::Minus => Polarity::Minus,
+                    };
+                    g.state
+                        .set_procedure(&g.model, seq, self.rec.procedure(polarity))?;
+                }
+                (
+                    self.rec.matched_count(Polarity::Plus),
+                    self.rec.matched_count(Polarity::Minus),
+                )
+            }
+            None => (0, 0),
+        };
+        let t3 = Instant::now();
+        let marker = tokens[tokens.len() - 1];
+        g.state.start(&g.model, marker)?;
+        let t4 = Instant::now();
+        let branches = g.state.batch();
+        let decoder = if branches > 1 {
+            &mut self.contrastive
+        } else {
+            &mut self.greedy
+        };
+        let d = decoder.run_on(
+            &mut DeviceBranches {
+                model: &g.model,
+                state: &mut g.state,
+            },
+            constraint,
+            &self.stop,
+        )?;
+        let t5 = Instant::now();
+        if codes.is_some() {
+            self.pending.remember(task_id, &self.rec);
+        }
+        let text = self.tok.decode(&d.tokens)?;
+        let (actions, validation) = check_plan(task, &text);
+        Ok(PlanOutcome {
+            actions,
+            text,
+            validation,
+            latency: Latency {
+                ground: t1 - t0,
+                prefill: (t2 - t1) + (t4 - t3),
+                // On the device the write runs inside the prompt's forward: in prefill.
+                memory: Duration::ZERO,
+                reconstruct: t3 - t2,
+                decode: t5 - t4,
+            },
+            tokens_in: g.prefixes[di].tokens().len() + tokens.len(),
             tokens_out: d.tokens.len(),
             forced: d.forced,
             matched,
