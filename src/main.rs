@@ -5,9 +5,8 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use nesypr::model::generate::{Stop, generate};
+use nesypr::model::generate::complete;
 use nesypr::model::gguf::{GgufFile, Summary};
-use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
@@ -281,36 +280,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             } else {
                 prompt
             };
-            let ids = tokenizer.encode(&text)?;
-            let mut cache = KvCache::new(lm.config(), ids.len() + max_tokens);
-            let mut scratch = lm.scratch(128, 1);
-            let stop = Stop {
-                max_tokens,
-                tokens: tokenizer.control_tokens().to_vec(),
-            };
-            let start = std::time::Instant::now();
-            let mut prefilled = None;
-            let out = generate(
-                &lm,
-                &mut scratch,
-                &mut cache,
-                &ids,
-                &stop,
-                &mut (),
-                &mut |_, _| {
-                    prefilled.get_or_insert_with(std::time::Instant::now);
-                },
-            )?;
-            let end = std::time::Instant::now();
-            let prefilled = prefilled.unwrap_or(end);
-            println!("{}", tokenizer.decode(&out.tokens)?);
+            let c = complete(&lm, &tokenizer, &text, max_tokens)?;
+            println!("{}", c.text);
             eprintln!(
                 "{} prompt tokens in {:.3} s, {} generated in {:.3} s ({:?})",
-                ids.len(),
-                (prefilled - start).as_secs_f64(),
-                out.tokens.len(),
-                (end - prefilled).as_secs_f64(),
-                out.stop
+                c.prompt_tokens,
+                c.prefill.as_secs_f64(),
+                c.generation.tokens.len(),
+                c.decode.as_secs_f64(),
+                c.generation.stop
             );
         }
         Command::Train {

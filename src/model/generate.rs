@@ -2,8 +2,11 @@
 //! forward pass, with a hook on every step's logits (constrained and contrastive decoding
 //! mask or rescore them there) and explicit stop conditions.
 
+use std::time::{Duration, Instant};
+
 use super::kv_cache::KvCache;
 use super::llama::{BlockHook, Model, ModelError, Row, Scratch};
+use super::tokenizer::{Tokenizer, TokenizerError};
 
 /// When generation ends.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -119,4 +122,63 @@ pub fn generate(
         model.forward(scratch, &row, &mut [&mut *cache], block_hook, true)?;
         logits.copy_from_slice(scratch.logits());
     }
+}
+
+/// Why [`complete`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum CompleteError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    Tokenizer(#[from] TokenizerError),
+}
+
+/// A timed completion of a text prompt by the backbone alone (`nesypr generate`): what the
+/// model says without the memory path, and how fast.
+#[derive(Debug, Clone)]
+pub struct Completion {
+    pub text: String,
+    pub prompt_tokens: usize,
+    pub generation: Generation,
+    pub prefill: Duration,
+    pub decode: Duration,
+}
+
+/// Greedy completion of `text` (special tokens recognized) up to `max_tokens` new tokens or
+/// a control token, in a cache sized for exactly that.
+pub fn complete(
+    model: &Model,
+    tokenizer: &Tokenizer,
+    text: &str,
+    max_tokens: usize,
+) -> Result<Completion, CompleteError> {
+    let ids = tokenizer.encode(text)?;
+    let mut cache = KvCache::new(model.config(), ids.len() + max_tokens);
+    let mut scratch = model.scratch(128, 1);
+    let stop = Stop {
+        max_tokens,
+        tokens: tokenizer.control_tokens().to_vec(),
+    };
+    let start = Instant::now();
+    let mut prefilled = None;
+    let generation = generate(
+        model,
+        &mut scratch,
+        &mut cache,
+        &ids,
+        &stop,
+        &mut (),
+        &mut |_, _| {
+            prefilled.get_or_insert_with(Instant::now);
+        },
+    )?;
+    let end = Instant::now();
+    let prefilled = prefilled.unwrap_or(end);
+    Ok(Completion {
+        text: tokenizer.decode(&generation.tokens)?,
+        prompt_tokens: ids.len(),
+        generation,
+        prefill: prefilled - start,
+        decode: end - prefilled,
+    })
 }
