@@ -1,0 +1,138 @@
+//! The Python client (tools/nesypr_client.py, on the PyPI `iceoryx2` package) against the
+//! real daemon: same layouts, same services. The test installs the package itself into
+//! target/ipc-venv (once; a fresh clone gets it on its first `make test`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use nesypr::ipc::{Client, Status, Task};
+use nesypr::pddl::{Domain, Problem};
+
+/// The PyPI package matching the crate (Cargo.toml pins iceoryx2 0.10.0).
+const PACKAGE: &str = "iceoryx2==0.10.0";
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// target/ipc-venv with the iceoryx2 package, built in a temporary folder and renamed into
+/// place so that an interrupted install is never mistaken for a finished one.
+fn venv_python() -> PathBuf {
+    let venv = root().join("target/ipc-venv");
+    let python = venv.join("bin/python");
+    if python.exists() {
+        return python;
+    }
+    let tmp = root().join(format!("target/ipc-venv.tmp{}", std::process::id()));
+    let run = |cmd: &mut Command| {
+        let out = cmd.output().expect("run python");
+        assert!(
+            out.status.success(),
+            "{cmd:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    run(Command::new("python3").args(["-m", "venv"]).arg(&tmp));
+    run(Command::new(tmp.join("bin/python")).args([
+        "-m",
+        "pip",
+        "install",
+        "--quiet",
+        "--disable-pip-version-check",
+        PACKAGE,
+    ]));
+    if std::fs::rename(&tmp, &venv).is_err() {
+        // Another run finished first; use its venv.
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    python
+}
+
+fn problem(n: usize) -> PathBuf {
+    nesypr::assets::dir().join(format!("pddlgym/minecraft_test/test_problem{n}.pddl"))
+}
+
+/// The first answer the client printed, as JSON.
+fn answer(out: &str) -> serde_json::Value {
+    let line = out.lines().next().expect("one answer");
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"))
+}
+
+#[test]
+fn the_python_client_plans_and_feeds_back_through_the_same_layouts() {
+    let python = venv_python();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let instance = format!("tpy{}", std::process::id());
+    let cfg = dir.path().join("serve.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "instance = \"{instance}\"\nbundles = [\"{}\"]\nbanks_dir = \"banks\"\nthreads = 1\nmax_plan_tokens = 48\n",
+            root().join("models/minecraft").display()
+        ),
+    )
+    .expect("config");
+    let mut daemon = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["serve", "--config"])
+        .arg(&cfg)
+        .stderr(std::fs::File::create(dir.path().join("serve.log")).expect("log"))
+        .spawn()
+        .expect("nesypr serve");
+    let rust = Client::connect_wait(&instance, Duration::from_secs(300)).expect("daemon up");
+
+    // The Rust client's plan of problem 0, before any feedback changes the banks.
+    let d = Domain::from_file(&nesypr::assets::dir().join("pddlgym/minecraft.pddl")).expect("d");
+    let p = Problem::from_file(&problem(0), &d).expect("problem");
+    let from_rust = rust
+        .plan(1, &Task::of(&p), Duration::from_secs(300))
+        .expect("rust plan");
+    assert_eq!(from_rust.status, Status::Planned, "{}", from_rust.text);
+
+    let run = |args: &[&str], files: &[&Path]| {
+        let out = Command::new(&python)
+            .arg(root().join("tools/nesypr_client.py"))
+            .args(["--instance", &instance])
+            .args(args)
+            .args(files)
+            .output()
+            .expect("python client");
+        assert!(
+            out.status.success(),
+            "python client: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).expect("utf-8")
+    };
+    // Same problem from Python (the sections cut from the file's text): the same plan.
+    let a = answer(&run(&[], &[&problem(0)]));
+    assert_eq!(a["status"], "Planned", "{a}");
+    assert_eq!(
+        a["text"],
+        from_rust.text.as_str(),
+        "Python and Rust get the same plan"
+    );
+
+    // Feedback from Python is applied and acknowledged.
+    let a = answer(&run(&["--feedback", "success"], &[&problem(1)]));
+    assert_eq!(a["status"], "Planned", "{a}");
+    assert_eq!(a["ack"], "Applied", "{a}");
+
+    // A malformed problem from Python gets the engine's error.
+    let bad = dir.path().join("bad.pddl");
+    std::fs::write(
+        &bad,
+        "(define (problem p) (:domain minecraft) (:objects agent - agent) (:init (handsfree nobody)) (:goal (handsfree agent)))",
+    )
+    .expect("write");
+    let a = answer(&run(&[], &[&bad]));
+    assert_eq!(a["status"], "Malformed", "{a}");
+    let why = a["text"].as_str().unwrap_or_default();
+    assert!(why.contains("undeclared object `nobody`"), "{a}");
+
+    let _ = Command::new("kill")
+        .args(["-TERM", &daemon.id().to_string()])
+        .status();
+    let status = daemon.wait().expect("daemon");
+    assert!(status.success(), "{status:?}");
+}
