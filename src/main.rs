@@ -11,7 +11,7 @@ use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::Model;
 use nesypr::model::tokenizer::Tokenizer;
 use nesypr::planner;
-use nesypr::{bundle, ipc, pddl, runtime, train};
+use nesypr::{eval, ipc, pddl, runtime, train};
 
 #[derive(Parser)]
 #[command(
@@ -63,7 +63,8 @@ enum Command {
         /// The bundle folder.
         #[arg(long)]
         bundle: PathBuf,
-        /// `test` or `train`: the folder named in the training config.
+        /// `test`, `train` or a named split of the training config (VirtualHome's `seen`,
+        /// `unseen`).
         #[arg(long, default_value = "test")]
         split: String,
         /// Score the base model alone, without the bundle's memory.
@@ -82,6 +83,67 @@ enum Command {
         verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+    },
+    /// Continual evaluation on a suite (the paper's experiments): seeded orders, binary
+    /// feedback only; writes eval/results/SUITE/CONFIG.{json,md} and rebuilds the summary
+    /// (eval/results/README.md) with the paper's numbers and the CSR plots.
+    Eval {
+        /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
+        /// virtualhome-environment.
+        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split", "summary"])]
+        suite: Option<String>,
+        /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
+        /// follow-minus, without-book, base (no memory module), planner or planner-optimal.
+        #[arg(long, default_value = "full")]
+        config: String,
+        /// The runtime's decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// The bundle folder (default: models/ and the suite's domain).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Tokens a plan may have.
+        #[arg(long, default_value_t = 128)]
+        max_tokens: usize,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
+        #[arg(long)]
+        seeds: Option<usize>,
+        /// Task sets, comma-separated (default: all of the suite's).
+        #[arg(long, value_delimiter = ',')]
+        sets: Vec<String>,
+        /// The first N tasks of each order only.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Fraction of the observation's facts removed (seeded), open loop.
+        #[arg(long, default_value_t = 0.0)]
+        drop: f64,
+        /// Phases of the CSR curve and the continual analysis.
+        #[arg(long, default_value_t = 15)]
+        phases: usize,
+        /// Re-evaluate the tasks met so far after every phase (FWT, BWT, FR, RR).
+        #[arg(long)]
+        continual: bool,
+        /// Closed-loop step budget.
+        #[arg(long, default_value_t = 30)]
+        step_budget: usize,
+        /// The planner's time limit per plan, seconds.
+        #[arg(long)]
+        timeout: Option<f64>,
+        #[arg(long, default_value = "eval/results")]
+        out: PathBuf,
+        /// Recompute eval/optimal.json (A*, LM-cut on every problem) and the VirtualHome
+        /// split from it, then exit.
+        #[arg(long)]
+        refresh_cache: bool,
+        /// Re-derive only the VirtualHome split from the committed eval/optimal.json, then
+        /// exit.
+        #[arg(long)]
+        refresh_split: bool,
+        /// Only rebuild eval/results/README.md and the plots from the recorded runs.
+        #[arg(long)]
+        summary: bool,
     },
     /// A whole plan for a task in one inference, with contrastive planning against the
     /// procedure banks; prints the plan, its validation and the latency split.
@@ -113,6 +175,10 @@ enum Command {
         feedback: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Where the model runs: cpu (our kernels) or cuda[:N] (a build with --features
+        /// cuda; docs/device.md).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// The planning daemon: serves plans and takes feedback over iceoryx2 shared memory
     /// (docs/ipc.md) until SIGTERM or SIGINT.
@@ -171,6 +237,9 @@ enum Command {
         /// The most states the search may store (its memory bound).
         #[arg(long, default_value_t = planner::DEFAULT_MAX_STATES)]
         max_states: usize,
+        /// Search every operator (no backward relevance pruning), to compare.
+        #[arg(long)]
+        keep_irrelevant: bool,
     },
 }
 
@@ -276,60 +345,92 @@ fn run(cli: Cli) -> Result<ExitCode> {
             verbose,
             threads,
         } => {
-            let (b, gguf_path) = bundle::Bundle::open(&dir, None)?;
-            let cfg: train::TrainConfig = toml::from_str(&b.manifest.training.config)?;
-            let gguf = GgufFile::open(&gguf_path)?;
-            let tok = Tokenizer::from_gguf(&gguf)?;
-            let lm = Model::load(&gguf, threads)?;
-            let mut metrics = Vec::new();
+            let opts = runtime::RuntimeOptions {
+                ablation: nesypr::decode::Ablation::WithoutCp,
+                without_memory: no_memory,
+                threads,
+                max_plan_tokens: max_tokens,
+                ..runtime::RuntimeOptions::default()
+            };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
-            for d in &cfg.domains {
-                let folder = if split == "train" { &d.train } else { &d.test };
-                let w = (!no_memory).then_some(&b.weights);
-                let s = train::score::score_split(
-                    &lm,
-                    &tok,
-                    w,
-                    train::score::Split {
-                        domain: &d.domain,
-                        folder,
-                        limit,
-                        max_tokens,
-                    },
-                    &mut |p| {
-                        if verbose {
-                            eprintln!(
-                                "{} {} ({}/{} executable):\n{}",
-                                p.problem,
-                                if p.success { "SOLVED" } else { "failed" },
-                                p.executable,
-                                p.steps,
-                                p.plan
-                            );
-                        }
-                    },
-                )?;
-                let tag = folder.rsplit('/').next().unwrap_or(folder).to_string();
+            let rows = train::score::score_bundle(&dir, &split, limit, opts, record, &mut |p| {
+                if verbose {
+                    eprintln!(
+                        "{} {} ({}/{} executable):\n{}",
+                        p.problem,
+                        if p.success { "SOLVED" } else { "failed" },
+                        p.executable,
+                        p.steps,
+                        p.plan
+                    );
+                }
+            })?;
+            for r in rows {
+                let s = &r.score;
                 println!(
-                    "| {tag} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                    "| {} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                    r.tag,
                     s.problems.len(),
                     s.unsolvable.len(),
                     s.csr(),
                     s.cgc(),
                     s.exe()
                 );
-                let mode = if no_memory { ".base" } else { "" };
-                metrics.push((format!("{tag}{mode}.csr"), s.csr()));
-                metrics.push((format!("{tag}{mode}.cgc"), s.cgc()));
-                metrics.push((format!("{tag}{mode}.exe"), s.exe()));
-                metrics.push((format!("{tag}{mode}.problems"), s.problems.len() as f64));
             }
-            if record {
-                let mut m = b.manifest.clone();
-                m.metrics.extend(metrics);
-                m.write(&dir)?;
+        }
+        Command::Eval {
+            suite,
+            config,
+            constrain,
+            bundle,
+            max_tokens,
+            threads,
+            seeds,
+            sets,
+            limit,
+            drop,
+            phases,
+            continual,
+            step_budget,
+            timeout,
+            out,
+            refresh_cache,
+            refresh_split,
+            summary,
+        } => {
+            if summary {
+                eval::report::summary(&out)?;
+                return Ok(ExitCode::SUCCESS);
             }
+            if refresh_cache || refresh_split {
+                eval::run::refresh_cache(refresh_cache)?;
+                return Ok(ExitCode::SUCCESS);
+            }
+            let suite = suite.unwrap_or_default();
+            let args = eval::AgentArgs {
+                config,
+                constrain,
+                bundle,
+                timeout_s: timeout,
+                threads,
+                max_plan_tokens: max_tokens,
+            };
+            let opts = eval::EvalOptions {
+                agent: eval::AgentSpec::parse(&args, &suite)?,
+                suite,
+                orders: seeds,
+                sets,
+                limit,
+                drop,
+                phases,
+                continual,
+                step_budget,
+                out,
+                command: std::env::args().collect::<Vec<_>>().join(" "),
+            };
+            let r = eval::run(&opts)?;
+            println!("{}", eval::report::run_markdown(&r));
         }
         Command::Plan {
             bundle,
@@ -343,6 +444,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             max_actions,
             feedback,
             threads,
+            device,
         } => {
             let d = pddl::Domain::from_file(&domain)?;
             let p = pddl::Problem::from_file(&problem, &d)?;
@@ -354,9 +456,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 threads,
                 max_plan_tokens: max_tokens,
                 max_actions,
+                device: device.parse()?,
                 ..runtime::RuntimeOptions::default()
             };
+            let opened = std::time::Instant::now();
             let mut rt = runtime::Runtime::open(&bundle, opts)?;
+            eprintln!(
+                "; {} opened, domain knowledge prefilled, in {:.2} s",
+                bundle.display(),
+                opened.elapsed().as_secs_f64()
+            );
             let out = rt.plan(0, &d, &p)?;
             println!("{out}");
             if feedback {
@@ -425,6 +534,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             heuristic,
             timeout,
             max_states,
+            keep_irrelevant,
         } => {
             let t0 = std::time::Instant::now();
             let d = pddl::Domain::from_file(&domain)?;
@@ -440,6 +550,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 cfg.engine = planner::Engine::parse(&name, weight)?;
                 cfg.preferred &= cfg.engine != planner::Engine::Astar;
             }
+            cfg.prune_irrelevant = !keep_irrelevant;
             if let Some(name) = heuristic {
                 cfg.heuristic = name.parse()?;
                 cfg.preferred &= cfg.heuristic == planner::HeuristicKind::Ff;

@@ -13,7 +13,7 @@ use super::{MemoryConfig, MemoryError, NORM_EPS, NamedTensors, vq};
 use crate::model::llama::{Config, RopeStyle};
 
 /// What the backbone computes once per example (without memory), and the targets.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Features {
     /// Position of the plan marker: W prompt positions come before it.
     pub plan_start: usize,
@@ -222,9 +222,9 @@ impl FrozenTop {
         let (h, kvh, hd) = (c.heads, c.kv_heads, c.head_dim);
         let xn = rms_norm(x, &blk.attn_norm, c.rms_eps)?;
         let (mut q, mut k, mut v) = (
-            xn.matmul(&blk.wq)?,
-            xn.matmul(&blk.wk)?,
-            xn.matmul(&blk.wv)?,
+            frozen(&xn, &blk.wq)?,
+            frozen(&xn, &blk.wk)?,
+            frozen(&xn, &blk.wv)?,
         );
         if let Some([bq, bk, bv]) = &blk.bias {
             q = q.broadcast_add(bq)?;
@@ -258,17 +258,20 @@ impl FrozenTop {
             .transpose(0, 1)?
             .contiguous()?
             .reshape((p, h * hd))?;
-        let x = (x + o.matmul(&blk.wo)?)?;
+        let x = (x + frozen(&o, &blk.wo)?)?;
         let xn = rms_norm(&x, &blk.ffn_norm, c.rms_eps)?;
-        let g = xn.matmul(&blk.w_gate)?;
-        let u = xn.matmul(&blk.w_up)?;
+        let g = frozen(&xn, &blk.w_gate)?;
+        let u = frozen(&xn, &blk.w_up)?;
         let a = (g.clone() * sigmoid(&g)?)?.mul(&u)?;
-        Ok((x + a.matmul(&blk.w_down)?)?)
+        Ok((x + frozen(&a, &blk.w_down)?)?)
     }
 
     /// Logits of the plan rows (P × vocab).
     fn head(&self, x: &Tensor) -> Result<Tensor, MemoryError> {
-        Ok(rms_norm(x, &self.out_norm, self.cfg.rms_eps)?.matmul(&self.output)?)
+        frozen(
+            &rms_norm(x, &self.out_norm, self.cfg.rms_eps)?,
+            &self.output,
+        )
     }
 }
 
@@ -319,6 +322,23 @@ impl MemoryVars {
         self.vars[self.index[&format!("mem.{layer}.{name}")]]
             .1
             .as_tensor()
+    }
+
+    /// Memory layer `i`'s parameters.
+    fn layer(&self, i: usize) -> MemLayer<'_> {
+        MemLayer {
+            slots: self.v(i, "slots"),
+            w_qw: self.v(i, "w_qw"),
+            w_kw: self.v(i, "w_kw"),
+            w_vw: self.v(i, "w_vw"),
+            w_up: self.v(i, "w_up"),
+            b_up: self.v(i, "b_up"),
+            w_qr: self.v(i, "w_qr"),
+            w_kr: self.v(i, "w_kr"),
+            g_o: self.v(i, "g_o"),
+            b_o: self.v(i, "b_o"),
+            w_o: self.v(i, "w_o"),
+        }
     }
 
     /// Every tensor, the book included, as f32 values.
@@ -375,7 +395,6 @@ pub fn forward(
     let mut x = Tensor::from_vec(f.plan.clone(), (p, d), dev)?.to_dtype(dt)?;
     let mut vq_loss = Tensor::zeros((), dt, dev)?;
     let mut written = Vec::new();
-    let scale = 1.0 / (a as f64).sqrt();
     for b in cfg.layers[0]..top.cfg.layers {
         if b > cfg.layers[0] {
             let (k, v) = &f.kv[b - cfg.layers[0] - 1];
@@ -384,21 +403,10 @@ pub fn forward(
             x = top.block(b, &x, w, (&k, &v))?;
         }
         let Some(i) = cfg.slot_of(b) else { continue };
-        // Write: U = softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up);
-        // M = g⊙U + (1−g)⊙E.
         let rows = f.prompt[i].len() / d;
-        let hn = norm(&Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?)?;
-        let slots = mem.v(i, "slots");
-        let qw = norm(slots)?.matmul(mem.v(i, "w_qw"))?;
-        let kw = hn.matmul(mem.v(i, "w_kw"))?;
-        let vw = hn.matmul(mem.v(i, "w_vw"))?;
-        let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
-        let u = att.matmul(&vw)?;
-        let g = sigmoid(
-            &u.matmul(mem.v(i, "w_up"))?
-                .broadcast_add(mem.v(i, "b_up"))?,
-        )?;
-        let m = ((&g * &u)? + (g.affine(-1.0, 1.0)? * slots)?)?;
+        let h = Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?;
+        let params = mem.layer(i);
+        let m = write_memory(&params, &h, a)?;
         // R = VQ(M), chunk by chunk.
         let mv: Vec<f32> = m.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let mut codes = vec![0u8; cfg.slots * cfg.chunks()];
@@ -410,18 +418,8 @@ pub fn forward(
             Vq::StraightThrough => (&m + (&r - &m)?.detach())?,
             Vq::Constant => r,
         };
-        // Read: p = softmax(n(x)W_qr (n(M)W_kr)ᵀ/√a); e = pM; h = e + σ(g_o⊙e + b_o)⊙pR;
-        // x ← x + hW_o.
-        let keys = norm(&m)?.matmul(mem.v(i, "w_kr"))?;
-        let q = norm(&x)?.matmul(mem.v(i, "w_qr"))?;
-        let pr = softmax_last(&(q.matmul(&keys.t()?)? * scale)?)?;
-        let e = pr.matmul(&m)?;
-        let go = sigmoid(
-            &e.broadcast_mul(mem.v(i, "g_o"))?
-                .broadcast_add(mem.v(i, "b_o"))?,
-        )?;
-        let h = (&e + (go * pr.matmul(&r)?)?)?;
-        x = (x + h.matmul(mem.v(i, "w_o"))?)?;
+        let keys = read_keys(&params, &m)?;
+        x = read_memory(&params, &x, &m, &keys, &r, a)?;
         written.push(Written { m: mv, codes });
     }
     let logits = top.head(&x)?;
@@ -439,6 +437,124 @@ pub fn forward(
         },
         logits,
     ))
+}
+
+/// `x · w` for a frozen base weight `w` (in × out). candle's own matmul backward also
+/// computes the gradient of `w` (in × out per product: for the output head that is
+/// D × vocab, most of a step's time); here only `x` gets one.
+fn frozen(x: &Tensor, w: &Tensor) -> Result<Tensor, MemoryError> {
+    Ok(x.contiguous()?.apply_op1(FrozenMatmul(w.clone()))?)
+}
+
+/// The custom op of [`frozen`]: holds the weight, differentiates only its argument.
+struct FrozenMatmul(Tensor);
+
+impl candle_core::CustomOp1 for FrozenMatmul {
+    fn name(&self) -> &'static str {
+        "frozen-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage;
+        let Some((a, b)) = layout.contiguous_offsets() else {
+            return Err(candle_core::Error::Msg(
+                "frozen-matmul: input not contiguous".into(),
+            ));
+        };
+        let shape = layout.shape();
+        let dev = &Device::Cpu;
+        let x = match storage {
+            CpuStorage::F32(v) => Tensor::from_slice(&v[a..b], shape, dev)?,
+            CpuStorage::F64(v) => Tensor::from_slice(&v[a..b], shape, dev)?,
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "frozen-matmul: f32 or f64 only".into(),
+                ));
+            }
+        };
+        let y = x.matmul(&self.0)?;
+        let out = y.shape().clone();
+        let flat = y.flatten_all()?;
+        Ok((
+            match storage {
+                CpuStorage::F64(_) => CpuStorage::F64(flat.to_vec1()?),
+                _ => CpuStorage::F32(flat.to_vec1()?),
+            },
+            out,
+        ))
+    }
+
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.matmul(&self.0.t()?)?))
+    }
+}
+
+/// One memory layer's parameters as tensors (shapes as in [`MemoryConfig::tensors`]):
+/// what [`write_memory`] and [`read_memory`] take, from the training graph's variables or
+/// from the device path's copies of a bundle.
+pub(crate) struct MemLayer<'a> {
+    pub slots: &'a Tensor,
+    pub w_qw: &'a Tensor,
+    pub w_kw: &'a Tensor,
+    pub w_vw: &'a Tensor,
+    pub w_up: &'a Tensor,
+    pub b_up: &'a Tensor,
+    pub w_qr: &'a Tensor,
+    pub w_kr: &'a Tensor,
+    pub g_o: &'a Tensor,
+    pub b_o: &'a Tensor,
+    pub w_o: &'a Tensor,
+}
+
+/// The write (Eq. 3-4) from the prompt's hidden states `h` (rows × D): U =
+/// softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up); M = g⊙U + (1−g)⊙E.
+pub(crate) fn write_memory(
+    p: &MemLayer<'_>,
+    h: &Tensor,
+    key_dim: usize,
+) -> Result<Tensor, MemoryError> {
+    let scale = 1.0 / (key_dim as f64).sqrt();
+    let hn = norm(h)?;
+    let qw = norm(p.slots)?.matmul(p.w_qw)?;
+    let kw = hn.matmul(p.w_kw)?;
+    let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
+    // (att · n(H)) · W_vw: S × T × D + S × D × D products instead of T × D × D.
+    let u = att.matmul(&hn)?.matmul(p.w_vw)?;
+    let g = sigmoid(&u.matmul(p.w_up)?.broadcast_add(p.b_up)?)?;
+    Ok(((&g * &u)? + (g.affine(-1.0, 1.0)? * p.slots)?)?)
+}
+
+/// The read keys n(M)·W_kr (S × a), computed once per written M.
+pub(crate) fn read_keys(p: &MemLayer<'_>, m: &Tensor) -> Result<Tensor, MemoryError> {
+    Ok(norm(m)?.matmul(p.w_kr)?)
+}
+
+/// The gated read (Eq. 7) of the plan rows `x` (P × D, or B × P × D with `r` B × S × D):
+/// p = softmax(n(x)W_qr keysᵀ/√a); e = pM; h = e + σ(g_o⊙e + b_o)⊙pR; returns x + hW_o.
+pub(crate) fn read_memory(
+    p: &MemLayer<'_>,
+    x: &Tensor,
+    m: &Tensor,
+    keys: &Tensor,
+    r: &Tensor,
+    key_dim: usize,
+) -> Result<Tensor, MemoryError> {
+    let scale = 1.0 / (key_dim as f64).sqrt();
+    let q = norm(x)?.broadcast_matmul(p.w_qr)?;
+    let pr = softmax_last(&(q.broadcast_matmul(&keys.t()?)? * scale)?)?;
+    let e = pr.broadcast_matmul(m)?;
+    let go = sigmoid(&e.broadcast_mul(p.g_o)?.broadcast_add(p.b_o)?)?;
+    let h = (&e + (go * pr.matmul(r)?)?)?;
+    Ok((x + h.broadcast_matmul(p.w_o)?)?)
 }
 
 fn norm(x: &Tensor) -> Result<Tensor, MemoryError> {

@@ -23,10 +23,11 @@ use crate::bank::{
 };
 use crate::bundle::{Bundle, BundleError};
 use crate::decode::{
-    Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, End, Mode, Procedure,
-    Rule,
+    Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, DeviceBranches, End,
+    Mode, Procedure, Rule,
 };
 use crate::memory::{MemoryError, MemoryHook, MemoryWeights};
+use crate::model::device::{Backend, DeviceError, DeviceModel, DevicePrefix, DeviceState};
 use crate::model::generate::{Stop, prefill};
 use crate::model::gguf::{GgufError, GgufFile};
 use crate::model::kv_cache::{KvCache, Prefix};
@@ -58,8 +59,17 @@ pub enum RuntimeError {
     Decode(#[from] DecodeError),
     #[error(transparent)]
     Constraint(#[from] ConstraintError),
+    #[error(
+        "task {problem}: every object a fact or the goal names must be declared in the \
+         problem's :objects or be a constant of the domain: {source}"
+    )]
+    Task {
+        problem: String,
+        #[source]
+        source: GroundError,
+    },
     #[error(transparent)]
-    Ground(#[from] GroundError),
+    Device(#[from] DeviceError),
     #[error("{bundle}: {source}")]
     Domains {
         bundle: PathBuf,
@@ -120,6 +130,11 @@ pub struct RuntimeOptions {
     pub bank_capacity: usize,
     /// Plans kept waiting for their feedback (the oldest is forgotten first).
     pub pending: usize,
+    /// Where the model runs: our CPU kernels, or the candle forward on a GPU
+    /// (docs/device.md; needs a build with `--features cuda`).
+    pub device: Backend,
+    /// The GPU path's weight and activation type (f16, bf16 or f32).
+    pub device_dtype: candle_core::DType,
 }
 
 impl Default for RuntimeOptions {
@@ -136,6 +151,8 @@ impl Default for RuntimeOptions {
             max_task_tokens: 1024,
             bank_capacity: DEFAULT_BANK_CAPACITY,
             pending: 64,
+            device: Backend::Cpu,
+            device_dtype: candle_core::DType::F16,
         }
     }
 }
@@ -145,9 +162,10 @@ impl Default for RuntimeOptions {
 pub struct Latency {
     /// Grounding, the constraint automaton, the prompt's text and tokens.
     pub ground: Duration,
-    /// The task's prompt rows through the model, the working memory's write, and the
-    /// plan marker's row of each branch.
+    /// The task's prompt rows through the model, and the plan marker's row of each branch.
     pub prefill: Duration,
+    /// The working memory's write from the prompt rows and its quantization (Eq. 3-6).
+    pub memory: Duration,
     /// R+ and R- from the banks (Eq. 10), handed to the branches.
     pub reconstruct: Duration,
     /// The plan's tokens.
@@ -156,7 +174,7 @@ pub struct Latency {
 
 impl Latency {
     pub fn total(&self) -> Duration {
-        self.ground + self.prefill + self.reconstruct + self.decode
+        self.ground + self.prefill + self.memory + self.reconstruct + self.decode
     }
 }
 
@@ -212,10 +230,11 @@ impl std::fmt::Display for PlanOutcome {
         )?;
         write!(
             f,
-            "; latency: ground {:.1} ms, prefill {:.1} ms, bank reconstruction {:.3} ms, \
-             decode {:.1} ms, total {:.1} ms",
+            "; latency: ground {:.1} ms, prefill {:.1} ms, memory write {:.1} ms, bank \
+             reconstruction {:.3} ms, decode {:.1} ms, total {:.1} ms",
             ms(l.ground),
             ms(l.prefill),
+            ms(l.memory),
             ms(l.reconstruct),
             ms(l.decode),
             ms(l.total())
@@ -248,6 +267,16 @@ pub struct Runtime {
     contrastive: Decoder,
     stop: Stop,
     end: u32,
+    /// The GPU path, when `opts.device` is one.
+    gpu: Option<Gpu>,
+}
+
+/// The model on a GPU: one state of the ablation's branches (they take the prompt
+/// together), and each domain's prefix there, in `Runtime::domains` order.
+struct Gpu {
+    model: DeviceModel,
+    state: DeviceState,
+    prefixes: Vec<Arc<DevicePrefix>>,
 }
 
 /// The bundle's fingerprint as bytes (bank files are tied to it).
@@ -339,7 +368,7 @@ impl Runtime {
             capacity_plus: opts.bank_capacity,
             capacity_minus: opts.bank_capacity,
         };
-        let gram = Gram::from_book(bundle.weights.book(), mc.units, mc.unit_dim)?;
+        let gram = Gram::from_book(&bundle.weights.book_f32(), mc.units, mc.unit_dim)?;
         let threshold = crate::bank::DEFAULT_THRESHOLD;
         let banks = match &opts.banks {
             Some(path) => Banks::open(path, &fingerprint(&bundle)?, shape, gram, threshold)?,
@@ -372,7 +401,7 @@ impl Runtime {
         }
         let weights = Arc::new(bundle.weights);
         let hook = (!opts.without_memory).then(|| {
-            let mut h = MemoryHook::new(weights, branches, opts.max_task_tokens);
+            let mut h = MemoryHook::new(weights.clone(), branches, opts.max_task_tokens);
             h.without_book(opts.without_book);
             h
         });
@@ -405,7 +434,27 @@ impl Runtime {
             max_tokens: opts.max_plan_tokens,
             tokens: tok.control_tokens().to_vec(),
         };
+        let gpu = match opts.device {
+            Backend::Cpu => None,
+            b => {
+                let memory = (!opts.without_memory).then_some(weights.as_ref());
+                let model =
+                    DeviceModel::load(&gguf, memory, &b.device()?, opts.device_dtype, context)?;
+                let mut state = model.state(branches, context, opts.max_task_tokens)?;
+                state.set_without_book(opts.without_book);
+                let prefixes = domains
+                    .iter()
+                    .map(|d| model.prefix(d.prefix.tokens(), branches))
+                    .collect::<Result<_, _>>()?;
+                Some(Gpu {
+                    model,
+                    state,
+                    prefixes,
+                })
+            }
+        };
         Ok(Self {
+            gpu,
             scratch: model.scratch(64, branches),
             pending: Pending::new(&shape, opts.pending),
             rec: Reconstruction::new(&shape),
@@ -448,10 +497,9 @@ impl Runtime {
     ) -> Result<PlanOutcome, RuntimeError> {
         let t0 = Instant::now();
         let knowledge = prompt::domain_part(domain);
-        let known = self
-            .domains
-            .iter()
-            .find(|d| d.knowledge == knowledge)
+        let di = self.domains.iter().position(|d| d.knowledge == knowledge);
+        let known = di
+            .map(|i| &self.domains[i])
             .ok_or_else(|| RuntimeError::UnknownDomain {
                 name: domain.name.clone(),
                 known: self
@@ -461,7 +509,10 @@ impl Runtime {
                     .collect::<Vec<_>>()
                     .join(", "),
             })?;
-        let task = GroundTask::new(domain, problem)?;
+        let task = GroundTask::new(domain, problem).map_err(|source| RuntimeError::Task {
+            problem: problem.name.clone(),
+            source,
+        })?;
         let mode = self.opts.constrain;
         let automaton = match mode {
             Mode::None => None,
@@ -479,6 +530,10 @@ impl Runtime {
             });
         }
         let t1 = Instant::now();
+        if self.gpu.is_some() {
+            let di = di.unwrap_or(0);
+            return self.plan_on_device(task_id, di, &task, &tokens, constraint.as_mut(), [t0, t1]);
+        }
 
         // The task's rows once, as sequence 0, after the domain's cached prefix; they write M.
         let (body, marker) = tokens.split_at(tokens.len() - 1);
@@ -499,6 +554,7 @@ impl Runtime {
             body,
             hook,
         )?;
+        let t_body = Instant::now();
         if let Some(h) = self.hook.as_mut() {
             h.write()?;
         }
@@ -585,11 +641,96 @@ impl Runtime {
             validation,
             latency: Latency {
                 ground: t1 - t0,
-                prefill: (t2 - t1) + (t4 - t3),
+                prefill: (t_body - t1) + (t4 - t3),
+                memory: t2 - t_body,
                 reconstruct: t3 - t2,
                 decode: t5 - t4,
             },
             tokens_in: w0 + tokens.len(),
+            tokens_out: d.tokens.len(),
+            forced: d.forced,
+            matched,
+            branches,
+            end: d.stop,
+        })
+    }
+
+    /// [`Runtime::plan`] on the GPU path, from the task's prompt tokens on: the branches
+    /// take the prompt together (so both run even when R+ = R-: CP over equal logits is
+    /// greedy decoding, and a second row costs little on a GPU).
+    fn plan_on_device(
+        &mut self,
+        task_id: TaskId,
+        di: usize,
+        task: &GroundTask,
+        tokens: &[u32],
+        constraint: Option<&mut Constraint>,
+        [t0, t1]: [Instant; 2],
+    ) -> Result<PlanOutcome, RuntimeError> {
+        let Some(g) = self.gpu.as_mut() else {
+            return Err(RuntimeError::Options("no GPU path".into()));
+        };
+        g.state.reset(Some(&g.prefixes[di]))?;
+        g.state.prompt(&g.model, tokens)?;
+        let t2 = Instant::now();
+        let ablation = self.opts.ablation.branches();
+        let codes = g.state.procedure().map(<[u8]>::to_vec);
+        let matched = match &codes {
+            Some(codes) => {
+                self.banks.reconstruct(codes, &mut self.rec)?;
+                for (seq, &p) in ablation.iter().enumerate() {
+                    let polarity = match p {
+                        Procedure::Composed => continue,
+                        Procedure::Plus => Polarity::Plus,
+                        Procedure::Minus => Polarity::Minus,
+                    };
+                    g.state
+                        .set_procedure(&g.model, seq, self.rec.procedure(polarity))?;
+                }
+                (
+                    self.rec.matched_count(Polarity::Plus),
+                    self.rec.matched_count(Polarity::Minus),
+                )
+            }
+            None => (0, 0),
+        };
+        let t3 = Instant::now();
+        let marker = tokens[tokens.len() - 1];
+        g.state.start(&g.model, marker)?;
+        let t4 = Instant::now();
+        let branches = g.state.batch();
+        let decoder = if branches > 1 {
+            &mut self.contrastive
+        } else {
+            &mut self.greedy
+        };
+        let d = decoder.run_on(
+            &mut DeviceBranches {
+                model: &g.model,
+                state: &mut g.state,
+            },
+            constraint,
+            &self.stop,
+        )?;
+        let t5 = Instant::now();
+        if codes.is_some() {
+            self.pending.remember(task_id, &self.rec);
+        }
+        let text = self.tok.decode(&d.tokens)?;
+        let (actions, validation) = check_plan(task, &text);
+        Ok(PlanOutcome {
+            actions,
+            text,
+            validation,
+            latency: Latency {
+                ground: t1 - t0,
+                prefill: (t2 - t1) + (t4 - t3),
+                // On the device the write runs inside the prompt's forward: in prefill.
+                memory: Duration::ZERO,
+                reconstruct: t3 - t2,
+                decode: t5 - t4,
+            },
+            tokens_in: g.prefixes[di].tokens().len() + tokens.len(),
             tokens_out: d.tokens.len(),
             forced: d.forced,
             matched,
@@ -605,6 +746,13 @@ impl Runtime {
         task_id: TaskId,
         success: bool,
     ) -> Result<FeedbackReport, RuntimeError> {
+        if self.hook.is_none() {
+            return Err(RuntimeError::Options(
+                "feedback needs the bundle's memory (R+ and R-); this runtime was opened \
+                 without_memory"
+                    .into(),
+            ));
+        }
         let rec = self
             .pending
             .take(task_id)
@@ -618,5 +766,46 @@ impl Runtime {
             Outcome::Failure
         };
         Ok(self.banks.feedback(outcome, rec)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_runtime_can_move_to_another_thread() {
+        // The daemon owns the runtime on its own thread.
+        fn send<T: Send>() {}
+        send::<Runtime>();
+    }
+
+    #[test]
+    fn plans_are_read_up_to_their_first_unreadable_line() {
+        let d = Domain::parse(
+            "(define (domain d) (:predicates (at ?x) (link ?x ?y))
+              (:action go :parameters (?x ?y) :precondition (and (at ?x) (link ?x ?y))
+                :effect (and (at ?y) (not (at ?x)))))",
+            "d",
+        )
+        .unwrap();
+        let p = Problem::parse(
+            "(define (problem p) (:domain d) (:objects a b c)
+              (:init (at a) (link a b) (link b c)) (:goal (and (at c))))",
+            "p",
+            &d,
+        )
+        .unwrap();
+        let t = GroundTask::new(&d, &p).unwrap();
+        let (actions, v) = check_plan(&t, "go a b\n\n  go b c  \n");
+        assert_eq!(actions, ["go a b", "go b c"]);
+        assert!(v.valid() && v.steps == 2);
+        // A line that is no action ends the run there; an unknown action fails there.
+        let (actions, v) = check_plan(&t, "go a b\ngo(b\ngo b c");
+        assert_eq!(actions.len(), 3);
+        assert_eq!((v.steps, v.applied, v.goal_reached), (1, 1, false));
+        let (_, v) = check_plan(&t, "go a b\nwhat now\ngo b c");
+        assert_eq!((v.steps, v.applied), (3, 1));
+        assert!(v.failure.is_some());
     }
 }
