@@ -6,7 +6,7 @@ BUNDLE ?= models/minecraft
 DEMO_DOMAIN := $(ASSETS)/pddlgym/minecraft.pddl
 DEMO_PROBLEM ?= $(ASSETS)/pddlgym/minecraft_test/test_problem0.pddl
 
-.PHONY: demo test assets build bench
+.PHONY: demo test assets build bench ipc-venv
 
 ## Fetch assets, build in release, run the main job on the default model: a whole plan
 ## for a PDDLGym minecraft test problem in one inference, with contrastive planning.
@@ -14,7 +14,7 @@ demo: assets build
 	target/release/nesypr plan --bundle $(BUNDLE) $(DEMO_DOMAIN) $(DEMO_PROBLEM)
 
 ## Fetch assets and run the whole test suite.
-test: assets
+test: assets ipc-venv
 	$(CARGO) test --release
 
 assets:
@@ -22,6 +22,15 @@ assets:
 
 build:
 	$(CARGO) build --release
+
+## The Python client's venv (PyPI iceoryx2, the crate's version) that tests/ipc_python.rs
+## runs tools/nesypr_client.py in; the stamp is written only once the install succeeded.
+IPC_VENV := target/ipc-venv
+ipc-venv: $(IPC_VENV)/.installed
+$(IPC_VENV)/.installed:
+	python3 -m venv --clear $(IPC_VENV)
+	$(IPC_VENV)/bin/python -m pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
+	touch $@
 
 ## Per-plan bench on this CPU (a sample: bench/README.md), the backbone beside llama.cpp,
 ## then bench/results/plan.md + plan.svg from every recorded per-plan run.

@@ -17,6 +17,7 @@ use nesypr::pddl::{Domain, Problem};
 const ROLE: &str = "NESYPR_IPC_ROLE";
 const INSTANCE: &str = "NESYPR_IPC_INSTANCE";
 const COUNT: &str = "NESYPR_IPC_COUNT";
+const PLAN_EVERY: &str = "NESYPR_IPC_PLAN_EVERY";
 const TIMEOUT: Duration = Duration::from_secs(300);
 
 fn root() -> PathBuf {
@@ -79,11 +80,21 @@ impl Daemon {
             .stderr(std::fs::File::create(&log).expect("log"))
             .spawn()
             .expect("nesypr serve");
-        let d = Daemon {
+        let mut d = Daemon {
             child,
             instance: instance.into(),
             log,
         };
+        // Its own word, not a client's connection: right after a SIGKILL the dead daemon's
+        // server may still be listed until its node is removed.
+        let t0 = Instant::now();
+        while !d.log_text().contains(": serving") {
+            if let Ok(Some(status)) = d.child.try_wait() {
+                panic!("the daemon exited ({status}) before serving:\n{}", d.log_text());
+            }
+            assert!(t0.elapsed() < TIMEOUT, "not serving:\n{}", d.log_text());
+            std::thread::sleep(Duration::from_millis(50));
+        }
         d.client();
         d
     }
@@ -129,11 +140,21 @@ fn spawn(
     instance: &str,
     count: usize,
 ) -> (Child, BufReader<std::process::ChildStdout>) {
+    spawn_with(role, instance, count, 1)
+}
+
+fn spawn_with(
+    role: &str,
+    instance: &str,
+    count: usize,
+    plan_every: usize,
+) -> (Child, BufReader<std::process::ChildStdout>) {
     let mut child = Command::new(std::env::current_exe().expect("exe"))
         .args(["child_role", "--exact", "--nocapture", "--test-threads=1"])
         .env(ROLE, role)
         .env(INSTANCE, instance)
         .env(COUNT, count.to_string())
+        .env(PLAN_EVERY, plan_every.to_string())
         .stdout(Stdio::piped())
         .spawn()
         .expect("spawn");
@@ -164,6 +185,9 @@ fn child_role() {
         .ok()
         .and_then(|c| c.parse().ok())
         .unwrap_or(1);
+    // libtest has written `test child_role ... ` without a newline: end that line, so that
+    // every line of ours starts with its tag.
+    println!();
     let mut client = Client::connect_wait(&instance, TIMEOUT).expect("connect");
     let t = tiny();
     match role.as_str() {
@@ -174,11 +198,24 @@ fn child_role() {
             let r = client.plan(id, &t, TIMEOUT);
             println!("answered {r:?}");
         }
-        // `count` plans in a row, each reported as `reply ID STATUS`.
+        // `count` requests in a row, every PLAN_EVERY-th planned, the others refused by
+        // turns as unknown-domain and malformed; each reported as `reply SENT GOT STATUS`.
         "stream" => {
-            for _ in 0..count {
+            let every: usize = std::env::var(PLAN_EVERY)
+                .ok()
+                .and_then(|c| c.parse().ok())
+                .unwrap_or(1);
+            for k in 0..count {
+                let mut task = t.clone();
+                if k % every != 0 {
+                    if k % 2 == 0 {
+                        task.domain = "sokoban".into();
+                    } else {
+                        task.init.push_str("\n(agentat nowhere)");
+                    }
+                }
                 let id = client.new_task_id();
-                let r = plan_retrying(&client, id, &t);
+                let r = client.plan(id, &task, TIMEOUT).expect("answer");
                 println!("reply {} {} {:?}", id, r.task_id, r.status);
             }
         }
@@ -209,7 +246,7 @@ fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_surviv
     let d = Daemon::start(
         dir.path(),
         &unique("err"),
-        "queue = 1\nmax_plan_tokens = 24",
+        "queue = 1\nmax_plan_tokens = 8",
     );
     let mut c = d.client();
     let good = task(0);
@@ -317,7 +354,7 @@ fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_surviv
     hang.kill().expect("kill");
     hang.wait().expect("reap");
     let id = c.new_task_id();
-    let r = ask(&c, id, &good);
+    let r = ask(&c, id, &tiny());
     assert_eq!(r.status, Status::Planned);
     assert_eq!(r.task_id, id);
 
@@ -342,13 +379,17 @@ fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_surviv
         log.contains("SIGTERM or SIGINT: stopping") && log.contains("stopped"),
         "{log}"
     );
+    assert!(
+        !log.contains('\u{1b}'),
+        "a log that is not a terminal has no colour codes:\n{log}"
+    );
 }
 
 #[test]
 fn sigkill_and_restart_keep_every_acknowledged_update_and_clients_carry_on() {
     let dir = tempfile::tempdir().expect("tempdir");
     let instance = unique("kill");
-    let extra = "max_plan_tokens = 8";
+    let extra = "max_plan_tokens = 1";
     let d = Daemon::start(dir.path(), &instance, extra);
     let (mut learner, out) = spawn("learn", &instance, 8);
     let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
@@ -441,10 +482,14 @@ fn sigkill_and_restart_keep_every_acknowledged_update_and_clients_carry_on() {
     );
 }
 
+/// The soak of the issue at test size (the 10,000-request run is `bench/ipc`, recorded in
+/// bench/results/ipc.md): 4 client processes at once, each 60 requests of which 2 are planned
+/// and the rest refused; every request gets exactly one answer, its own.
 #[test]
 fn concurrent_clients_get_exactly_one_answer_each_and_memory_stays_flat() {
     const CLIENTS: usize = 4;
-    const EACH: usize = 25;
+    const EACH: usize = 60;
+    const PLAN_EVERY: usize = 30;
     let dir = tempfile::tempdir().expect("tempdir");
     let d = Daemon::start(
         dir.path(),
@@ -453,17 +498,16 @@ fn concurrent_clients_get_exactly_one_answer_each_and_memory_stays_flat() {
     );
     // Warm: the first plans allocate the runtime's per-request buffers.
     let c = d.client();
-    for id in 1..=3 {
-        assert_eq!(
-            c.plan(id, &task(0), TIMEOUT).expect("plan").status,
-            Status::Planned
-        );
+    for id in 1..=2 {
+        let r = c.plan(id, &tiny(), TIMEOUT).expect("plan");
+        assert_eq!(r.status, Status::Planned, "{}", r.text);
     }
     let rss_before = d.rss_kib();
     let kids: Vec<_> = (0..CLIENTS)
-        .map(|_| spawn("stream", &d.instance, EACH))
+        .map(|_| spawn_with("stream", &d.instance, EACH, PLAN_EVERY))
         .collect();
-    let mut sent = std::collections::HashSet::new();
+    let mut answered = std::collections::HashSet::new();
+    let mut planned = 0;
     for (mut child, out) in kids {
         for l in out.lines().map_while(Result::ok) {
             let Some(rest) = l.strip_prefix("reply ") else {
@@ -472,12 +516,17 @@ fn concurrent_clients_get_exactly_one_answer_each_and_memory_stays_flat() {
             let f: Vec<&str> = rest.split_whitespace().collect();
             assert_eq!(f.len(), 3, "{l}");
             assert_eq!(f[0], f[1], "the answer is to the request sent");
-            assert_eq!(f[2], "Planned", "{l}");
-            assert!(sent.insert(f[0].to_string()), "duplicate answer {l}");
+            assert!(
+                ["Planned", "UnknownDomain", "Malformed"].contains(&f[2]),
+                "{l}"
+            );
+            planned += usize::from(f[2] == "Planned");
+            assert!(answered.insert(f[0].to_string()), "duplicate answer {l}");
         }
         assert!(child.wait().expect("child").success());
     }
-    assert_eq!(sent.len(), CLIENTS * EACH);
+    assert_eq!(answered.len(), CLIENTS * EACH, "one answer per request");
+    assert_eq!(planned, CLIENTS * EACH / PLAN_EVERY);
     let rss_after = d.rss_kib();
     let growth = rss_after as f64 / rss_before as f64 - 1.0;
     assert!(

@@ -1,6 +1,6 @@
 //! The Python client (tools/nesypr_client.py, on the PyPI `iceoryx2` package) against the
-//! real daemon: same layouts, same services. The test installs the package itself into
-//! target/ipc-venv (once; a fresh clone gets it on its first `make test`).
+//! real daemon: same layouts, same services, in target/ipc-venv (`make ipc-venv`, a
+//! prerequisite of `make test`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -9,44 +9,20 @@ use std::time::Duration;
 use nesypr::ipc::{Client, Status, Task};
 use nesypr::pddl::{Domain, Problem};
 
-/// The PyPI package matching the crate (Cargo.toml pins iceoryx2 0.10.0).
-const PACKAGE: &str = "iceoryx2==0.10.0";
-
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// target/ipc-venv with the iceoryx2 package, built in a temporary folder and renamed into
-/// place so that an interrupted install is never mistaken for a finished one.
+/// target/ipc-venv with the PyPI iceoryx2 package of the crate's version: `make ipc-venv`
+/// installs it (`make test` does first).
 fn venv_python() -> PathBuf {
     let venv = root().join("target/ipc-venv");
-    let python = venv.join("bin/python");
-    if python.exists() {
-        return python;
-    }
-    let tmp = root().join(format!("target/ipc-venv.tmp{}", std::process::id()));
-    let run = |cmd: &mut Command| {
-        let out = cmd.output().expect("run python");
-        assert!(
-            out.status.success(),
-            "{cmd:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    };
-    run(Command::new("python3").args(["-m", "venv"]).arg(&tmp));
-    run(Command::new(tmp.join("bin/python")).args([
-        "-m",
-        "pip",
-        "install",
-        "--quiet",
-        "--disable-pip-version-check",
-        PACKAGE,
-    ]));
-    if std::fs::rename(&tmp, &venv).is_err() {
-        // Another run finished first; use its venv.
-        let _ = std::fs::remove_dir_all(&tmp);
-    }
-    python
+    assert!(
+        venv.join(".installed").exists(),
+        "{} is missing: `make ipc-venv` installs the Python client's iceoryx2 package",
+        venv.display()
+    );
+    venv.join("bin/python")
 }
 
 fn problem(n: usize) -> PathBuf {
@@ -68,7 +44,7 @@ fn the_python_client_plans_and_feeds_back_through_the_same_layouts() {
     std::fs::write(
         &cfg,
         format!(
-            "instance = \"{instance}\"\nbundles = [\"{}\"]\nbanks_dir = \"banks\"\nthreads = 1\nmax_plan_tokens = 48\n",
+            "instance = \"{instance}\"\nbundles = [\"{}\"]\nbanks_dir = \"banks\"\nthreads = 1\nmax_plan_tokens = 8\n",
             root().join("models/minecraft").display()
         ),
     )

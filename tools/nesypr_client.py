@@ -194,10 +194,13 @@ class Client:
         self.daemon.notify_with_custom_event_id(iox2.EventId.new(REQUEST_SENT))
         deadline = t0 + timeout
         while True:
+            # is_connected first: the daemon sends its answer, then lets go of the request,
+            # so a disconnected request may still have its answer waiting.
+            connected = pending.is_connected
             r = pending.receive()
             if r is not None:
                 break
-            if not pending.is_connected:
+            if not connected:
                 raise ConnectionError("the daemon went away before answering")
             self._sleep(deadline)
         rt = time.monotonic() - t0

@@ -1,29 +1,65 @@
-//! The daemon's IPC cost per request: a real `nesypr serve` on models/minecraft, clients
-//! waiting on events (never polling); for every answer, the client's round trip minus the
-//! daemon's own handling time (`PlanResponse::handled_ns`, receipt to answer). Then a soak:
-//! concurrent clients, exactly one answer per request, and the daemon's resident memory
-//! before and after.
+//! The daemon's IPC cost per request and a soak: a real `nesypr serve` on models/minecraft,
+//! clients that wait on events (never poll). The cost of one request is the client's round
+//! trip minus the daemon's own handling time (`PlanResponse::handled_ns`, receipt to answer,
+//! which holds the planning): what the shared memory, the two wake-ups and, for planned
+//! requests, the hand-over between the daemon's threads add.
 //!
-//! `cargo bench --bench ipc -- [--refused N] [--planned N] [--soak N] [--clients N]`
-//! (defaults 2000, 100, 400, 4). Refused requests (unknown domain) are answered by the
-//! IPC thread; planned ones go through the planner thread and the runtime (the smallest real
-//! task, one plan token), so their overhead includes the hand-over between the threads and
-//! the wake-up of a client that slept through the plan. Results: bench/results/ipc.md.
+//! `cargo bench --bench ipc -- [--refused N] [--idle N] [--planned N] [--soak N]
+//! [--clients N] [--plan-every N] [--threads N] [--out FILE]` (defaults 2000, 50, 20,
+//! 10000, 4, 100, and the daemon's runtime on 2 threads):
+//! 1. `--refused` unknown-domain requests from one client, back to back, answered by the IPC
+//!    thread; then `--idle` more, each after a second of idling (both processes asleep, as
+//!    around a plan);
+//! 2. `--planned` planned requests (the smallest real task, one plan token) from one client,
+//!    which sleeps through the plan and is woken by the planner thread;
+//! 3. the soak: `--clients` client processes (this binary re-run with NESYPR_BENCH_IPC
+//!    set) send `--soak` requests in all, each of them every `--plan-every`th request a
+//!    planned one and the others unknown-domain and malformed ones by turns; every request
+//!    must get exactly one answer, to itself; the daemon's resident memory is read before,
+//!    every 100 ms during, and after.
+//!
+//! Prints a Markdown report (machine, commit, load average, figures), also written to
+//! `--out`. Results: bench/results/ipc.md.
 
+use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
-use std::process::{Child, Command};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use nesypr::ipc::{Client, Status, Task};
 
-const TIMEOUT: Duration = Duration::from_secs(300);
+const TIMEOUT: Duration = Duration::from_secs(600);
+/// The pause before each request of the `--idle` section: as long as a plan, so that both
+/// sides are asleep when the request comes, as for a planned one.
+const IDLE: Duration = Duration::from_millis(1000);
+/// Set in a soak client process: `INSTANCE FIRST_ID COUNT PLAN_EVERY`.
+const ROLE: &str = "NESYPR_BENCH_IPC";
 
+/// The smallest real task: two squares, move to the other one (a prompt of a few dozen
+/// tokens, so that the plan costs little beside the IPC).
 fn tiny() -> Task {
     Task {
         domain: "minecraft".into(),
         objects: "agent - agent\nloc-0-0 - static\nloc-0-1 - static".into(),
         init: "(agentat loc-0-0)\n(handsfree agent)\n(move loc-0-0)\n(move loc-0-1)".into(),
         goal: "(agentat loc-0-1)".into(),
+    }
+}
+
+/// The soak's three kinds of request, and the answers each may get.
+fn soak_task(k: usize, plan_every: usize) -> (Task, &'static [Status]) {
+    let mut t = tiny();
+    if k.is_multiple_of(plan_every) {
+        // A full queue answers Busy: an answer too.
+        (t, &[Status::Planned, Status::Busy])
+    } else if k % 2 == 0 {
+        t.domain = "sokoban".into();
+        (t, &[Status::UnknownDomain])
+    } else {
+        t.init.push_str("\n(agentat nowhere)");
+        (t, &[Status::Malformed])
     }
 }
 
@@ -34,6 +70,13 @@ fn arg(name: &str, default: usize) -> usize {
         .and_then(|i| args.get(i + 1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
+}
+
+fn arg_str(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
 }
 
 fn rss_kib(pid: u32) -> u64 {
@@ -47,16 +90,28 @@ fn rss_kib(pid: u32) -> u64 {
         .unwrap_or(0)
 }
 
-/// p50, p99 and max of `v` in microseconds.
-fn summary(v: &mut [Duration]) -> (f64, f64, f64) {
+/// p50, p99 and max in microseconds.
+fn quantiles(v: &mut [Duration]) -> (f64, f64, f64) {
+    if v.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
     v.sort();
     let at = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize].as_secs_f64() * 1e6;
     (at(0.5), at(0.99), at(1.0))
 }
 
-fn overheads(c: &Client, n: usize, task: &Task, expect: Status, first: u64) -> Vec<Duration> {
+/// `n` requests one after the other, each after `pause`: their overheads.
+fn overheads(
+    c: &Client,
+    n: usize,
+    task: &Task,
+    expect: Status,
+    first: u64,
+    pause: Duration,
+) -> Vec<Duration> {
     (0..n)
         .map(|i| {
+            std::thread::sleep(pause);
             let r = c.plan(first + i as u64, task, TIMEOUT).expect("answer");
             assert_eq!(r.status, expect, "{}", r.text);
             r.round_trip.saturating_sub(r.handled)
@@ -64,11 +119,83 @@ fn overheads(c: &Client, n: usize, task: &Task, expect: Status, first: u64) -> V
         .collect()
 }
 
+/// A soak client process: `count` requests, one line `reply SENT GOT STATUS OVERHEAD_NS
+/// KIND` each (`KIND` 0 for planned, 1 for refused), then `done`.
+fn soak_client(spec: &str) {
+    let f: Vec<&str> = spec.split_whitespace().collect();
+    let [instance, first, count, plan_every] = f[..] else {
+        panic!("{ROLE}={spec}: expected INSTANCE FIRST COUNT PLAN_EVERY");
+    };
+    let parse = |s: &str| s.parse::<u64>().expect("number");
+    let (first, count, plan_every) = (parse(first), parse(count), parse(plan_every) as usize);
+    let c = Client::connect(instance).expect("client");
+    let mut out = std::io::stdout().lock();
+    for k in 0..count {
+        let (task, allowed) = soak_task(k as usize, plan_every);
+        let id = first + k;
+        let r = c.plan(id, &task, TIMEOUT).expect("answer");
+        assert!(
+            allowed.contains(&r.status),
+            "{id}: {:?} {}",
+            r.status,
+            r.text
+        );
+        let kind = u8::from(allowed[0] != Status::Planned);
+        writeln!(
+            out,
+            "reply {id} {} {:?} {} {kind}",
+            r.task_id,
+            r.status,
+            r.round_trip.saturating_sub(r.handled).as_nanos()
+        )
+        .expect("stdout");
+    }
+    writeln!(out, "done").expect("stdout");
+}
+
+fn commit() -> String {
+    let git = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+            .unwrap_or_default()
+    };
+    let head = git(&["rev-parse", "--short", "HEAD"]);
+    let dirty = !git(&["status", "--porcelain", "--untracked-files=no"]).is_empty();
+    format!("{head}{}", if dirty { " (with uncommitted changes)" } else { "" })
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("model name"))
+                .map(|v| v.trim_start_matches([' ', '\t', ':']).to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+fn load() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}
+
 fn main() {
+    if let Ok(spec) = std::env::var(ROLE) {
+        soak_client(&spec);
+        return;
+    }
     let refused = arg("--refused", 2000);
-    let planned = arg("--planned", 100);
-    let soak = arg("--soak", 400);
+    let idle = arg("--idle", 50);
+    let planned = arg("--planned", 20);
+    let soak = arg("--soak", 10_000);
     let clients = arg("--clients", 4).max(1);
+    let plan_every = arg("--plan-every", 100).max(1);
+    let threads = arg("--threads", 2).max(1);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let dir = tempfile::tempdir().expect("tempdir");
     let instance = format!("bench{}", std::process::id());
@@ -76,12 +203,14 @@ fn main() {
     std::fs::write(
         &cfg,
         format!(
-            "instance = \"{instance}\"\nbundles = [\"{}\"]\nbanks_dir = \"banks\"\nthreads = 2\nmax_plan_tokens = 1\nqueue = {clients}\nrequests_per_client = 1\nmax_clients = {}\n",
+            "instance = \"{instance}\"\nbundles = [\"{}\"]\nbanks_dir = \"banks\"\nthreads = {threads}\nmax_plan_tokens = 1\nqueue = 2\nrequests_per_client = 1\nmax_clients = {}\n",
             root.join("models/minecraft").display(),
             clients + 2
         ),
     )
     .expect("config");
+    let load_before = load();
+    let t_start = utc_now();
     let mut daemon: Child = Command::new(env!("CARGO_BIN_EXE_nesypr"))
         .args(["serve", "--config"])
         .arg(&cfg)
@@ -90,72 +219,159 @@ fn main() {
         .expect("nesypr serve");
     let c = Client::connect_wait(&instance, TIMEOUT).expect("daemon up");
     let mut unknown = tiny();
-    unknown.domain = "none".into();
+    unknown.domain = "sokoban".into();
 
-    println!("| requests | kind | overhead p50 µs | p99 µs | max µs |");
-    println!("| --- | --- | --- | --- | --- |");
-    let mut v = overheads(&c, refused, &unknown, Status::UnknownDomain, 1);
-    let (p50, p99, max) = summary(&mut v);
-    println!("| {refused} | refused by the IPC thread | {p50:.1} | {p99:.1} | {max:.1} |");
+    let mut report = String::new();
+    let mut line = |s: String| {
+        println!("{s}");
+        report.push_str(&s);
+        report.push('\n');
+    };
+    line("| requests | kind | overhead p50 µs | p99 µs | max µs |".into());
+    line("| --- | --- | --- | --- | --- |".into());
+    let mut v = overheads(&c, refused, &unknown, Status::UnknownDomain, 1, Duration::ZERO);
+    let (p50, p99, max) = quantiles(&mut v);
+    line(format!(
+        "| {refused} | refused by the IPC thread (unknown domain), back to back | {p50:.1} | {p99:.1} | {max:.1} |"
+    ));
+    let mut v = overheads(&c, idle, &unknown, Status::UnknownDomain, 500_000, IDLE);
+    let (p50, p99, max) = quantiles(&mut v);
+    line(format!(
+        "| {idle} | refused by the IPC thread, each after {} ms idle | {p50:.1} | {p99:.1} | {max:.1} |",
+        IDLE.as_millis()
+    ));
     let t0 = Instant::now();
-    let mut v = overheads(&c, planned, &tiny(), Status::Planned, 1_000_000);
+    let mut v = overheads(&c, planned, &tiny(), Status::Planned, 1_000_000, Duration::ZERO);
     let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64;
-    let (p50, p99, max) = summary(&mut v);
-    println!(
-        "| {planned} | planned (1 token, {:.0} ms per plan) | {p50:.1} | {p99:.1} | {max:.1} |",
+    let (p50, p99, max) = quantiles(&mut v);
+    line(format!(
+        "| {planned} | planned (1 plan token, {:.0} ms a plan) | {p50:.1} | {p99:.1} | {max:.1} |",
         per_plan * 1e3
-    );
+    ));
 
-    // Soak: `clients` threads, each its own client (node), `soak` planned requests in all.
-    let rss0 = rss_kib(daemon.id());
-    let t0 = Instant::now();
+    // The soak.
+    let pid = daemon.id();
+    let rss0 = rss_kib(pid);
+    let stop = Arc::new(AtomicBool::new(false));
+    let peak = Arc::new(AtomicU64::new(rss0));
+    let sampler = {
+        let (stop, peak) = (stop.clone(), peak.clone());
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                peak.fetch_max(rss_kib(pid), Ordering::Relaxed);
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
     let each = soak / clients;
-    let threads: Vec<_> = (0..clients)
+    let t0 = Instant::now();
+    let kids: Vec<(u64, Child)> = (0..clients)
         .map(|k| {
-            let instance = instance.clone();
+            let first = 10_000_000 * (k as u64 + 1);
+            let child = Command::new(std::env::current_exe().expect("exe"))
+                .env(ROLE, format!("{instance} {first} {each} {plan_every}"))
+                .stdout(Stdio::piped())
+                .spawn()
+                .expect("soak client");
+            (first, child)
+        })
+        .collect();
+    let readers: Vec<_> = kids
+        .into_iter()
+        .map(|(first, mut child)| {
+            let out = BufReader::new(child.stdout.take().expect("stdout"));
             std::thread::spawn(move || {
-                let c = Client::connect(&instance).expect("client");
-                let first = 2_000_000 + (k * each) as u64;
-                let mut ids = Vec::with_capacity(each);
-                let mut over = Vec::with_capacity(each);
-                for i in 0..each {
-                    let id = first + i as u64;
-                    let r = c.plan(id, &tiny(), TIMEOUT).expect("answer");
-                    assert_eq!(r.status, Status::Planned, "{}", r.text);
-                    ids.push(r.task_id);
-                    over.push(r.round_trip.saturating_sub(r.handled));
-                }
-                (ids, over)
+                let lines: Vec<String> = out.lines().map_while(Result::ok).collect();
+                let status = child.wait().expect("soak client");
+                (first, lines, status)
             })
         })
         .collect();
-    let mut ids = Vec::new();
-    let mut over = Vec::new();
-    for t in threads {
-        let (i, o) = t.join().expect("client thread");
-        ids.extend(i);
-        over.extend(o);
+    let mut answered = 0usize;
+    let mut statuses = std::collections::BTreeMap::<String, usize>::new();
+    let (mut over_refused, mut over_planned) = (Vec::new(), Vec::new());
+    for r in readers {
+        let (first, lines, status) = r.join().expect("reader");
+        assert!(status.success(), "a soak client failed: {status}");
+        assert_eq!(lines.last().map(String::as_str), Some("done"));
+        let mut seen = vec![0u32; each];
+        for l in lines.iter().filter_map(|l| l.strip_prefix("reply ")) {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let [sent, got, st, ns, kind] = f[..] else {
+                panic!("bad line {l}");
+            };
+            assert_eq!(sent, got, "the answer is to the request sent");
+            let sent: u64 = sent.parse().expect("id");
+            seen[(sent - first) as usize] += 1;
+            *statuses.entry(st.to_string()).or_default() += 1;
+            let d = Duration::from_nanos(ns.parse().expect("ns"));
+            if kind == "0" {
+                over_planned.push(d);
+            } else {
+                over_refused.push(d);
+            }
+            answered += 1;
+        }
+        assert!(
+            seen.iter().all(|&n| n == 1),
+            "every request of client {first} answered exactly once"
+        );
     }
     let wall = t0.elapsed();
-    let rss1 = rss_kib(daemon.id());
+    stop.store(true, Ordering::Relaxed);
+    sampler.join().expect("sampler");
+    let rss1 = rss_kib(pid);
+    let peak = peak.load(Ordering::Relaxed).max(rss1);
     let sent = each * clients;
-    let mut unique = ids.clone();
-    unique.sort();
-    unique.dedup();
-    let (p50, p99, max) = summary(&mut over);
-    println!("| {sent} | soak, {clients} concurrent clients | {p50:.1} | {p99:.1} | {max:.1} |");
-    println!();
-    println!(
-        "soak: {sent} sent, {} answers, {} distinct, {:.0} s; daemon RSS {rss0} kB → {rss1} kB ({:+.2} %)",
-        ids.len(),
-        unique.len(),
+    let (p50, p99, max) = quantiles(&mut over_refused);
+    line(format!(
+        "| {} | soak, {clients} client processes: refused (unknown domain, malformed) | {p50:.1} | {p99:.1} | {max:.1} |",
+        over_refused.len()
+    ));
+    let (p50, p99, max) = quantiles(&mut over_planned);
+    line(format!(
+        "| {} | soak, {clients} client processes: planned or busy | {p50:.1} | {p99:.1} | {max:.1} |",
+        over_planned.len()
+    ));
+    line(String::new());
+    let growth = |to: u64| (to as f64 / rss0.max(1) as f64 - 1.0) * 100.0;
+    line(format!(
+        "Soak: {sent} requests sent, {answered} answered, each exactly once, to itself ({}); {:.1} s. Daemon resident memory {rss0} kB before, {rss1} kB after ({:+.2} %), peak {peak} kB ({:+.2} %).",
+        statuses
+            .iter()
+            .map(|(s, n)| format!("{s} {n}"))
+            .collect::<Vec<_>>()
+            .join(", "),
         wall.as_secs_f64(),
-        (rss1 as f64 / rss0.max(1) as f64 - 1.0) * 100.0
-    );
-    assert_eq!(unique.len(), sent, "every request answered exactly once");
+        growth(rss1),
+        growth(peak)
+    ));
+    assert_eq!(answered, sent, "every request answered");
+
     let _ = Command::new("kill")
-        .args(["-TERM", &daemon.id().to_string()])
+        .args(["-TERM", &pid.to_string()])
         .status();
     let status = daemon.wait().expect("daemon");
-    println!("daemon exit after SIGTERM: {status}");
+    line(format!("Daemon exit after SIGTERM: {status}."));
+    line(String::new());
+    line(format!(
+        "Machine: {}, {} cores; load average {load_before} before, {} after. Commit {}, started {t_start}.",
+        cpu_model(),
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        load(),
+        commit()
+    ));
+    if let Some(out) = arg_str("--out") {
+        std::fs::write(&out, &report).unwrap_or_else(|e| panic!("{out}: {e}"));
+    }
+}
+
+/// The current UTC time as `YYYY-MM-DD HH:MM UTC` (from `date`, to need no date crate).
+fn utc_now() -> String {
+    Command::new("date")
+        .args(["-u", "+%Y-%m-%d %H:%M UTC"])
+        .output()
+        .ok()
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_default()
 }

@@ -235,10 +235,13 @@ impl Client {
             .notify_with_custom_event_id(REQUEST_SENT)
             .map_err(ice("waking the daemon"))?;
         loop {
+            // Read `is_connected` first: the daemon sends its answer, then lets go of the
+            // request, so a disconnected request may still have its answer waiting.
+            let connected = pending.is_connected();
             if let Some(r) = pending.receive().map_err(ice("receiving a response"))? {
                 return Reply::of(&r, t0.elapsed());
             }
-            if !pending.is_connected() {
+            if !connected {
                 return Err(IpcError::Disconnected);
             }
             self.sleep(t0, timeout)?;

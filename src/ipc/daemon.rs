@@ -20,7 +20,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use iceoryx2::active_request::ActiveRequest;
-use iceoryx2::node::NodeBuilder;
+use iceoryx2::node::{Node, NodeBuilder, NodeState, NodeView};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
@@ -180,19 +180,24 @@ where
     F: FnOnce() -> Result<P, String> + Send + 'static,
 {
     services::quiet_iceoryx2();
+    services::check_instance(&cfg.instance)?;
+    let name = format!("{DAEMON_NODE}{}", cfg.instance);
     let node = NodeBuilder::new()
-        .name(&NodeName::new("nesypr-serve").map_err(ice("node name"))?)
+        .name(&NodeName::new(&name).map_err(ice(format!("node name `{name}`")))?)
         .create::<S>()
         .map_err(ice("creating the daemon's node"))?;
-    // A daemon killed before left its ports in the services: remove them, or clients would
+    // A daemon killed before left its node and ports behind: remove them, or clients would
     // keep delivering to (and waiting on) the dead one.
-    let swept = node.try_cleanup_dead_nodes();
+    let swept = sweep(&node)?;
     info!(
         instance = cfg.instance,
-        dead_nodes_removed = swept.cleanups,
-        failed = swept.failed_cleanups,
+        dead_nodes_removed = swept.removed,
+        failed = swept.failed,
         "starting"
     );
+    if swept.live_daemon {
+        return Err(IpcError::AlreadyServed(cfg.instance.clone()));
+    }
     let svc = Services::create(
         &node,
         &cfg.instance,
@@ -201,8 +206,12 @@ where
             requests_per_client: cfg.requests_per_client,
         },
     )?;
-    if svc.plan.dynamic_config().number_of_servers() > 0 {
-        return Err(IpcError::AlreadyServed(cfg.instance.clone()));
+    let stale = svc.plan.dynamic_config().number_of_servers();
+    if stale > 0 {
+        warn!(
+            servers = stale,
+            "the plan service lists a server of no live daemon (its node could not be removed)"
+        );
     }
 
     let queue: Arc<Queue<PlanJob, Feedback>> = Arc::new(Queue::new(cfg.queue, cfg.feedback_queue));
@@ -317,6 +326,52 @@ where
     summary.feedback_applied = w.feedback_applied;
     info!(?summary, "stopped");
     Ok(summary)
+}
+
+/// The daemon's node name is this and the instance: a starting daemon recognizes a live one
+/// of its instance by it.
+const DAEMON_NODE: &str = "nesypr-serve/";
+
+/// How long start-up waits for another process that is removing the same dead node.
+const STALE_WAIT: Duration = Duration::from_secs(5);
+
+/// What the start-up sweep of the machine's iceoryx2 nodes found.
+#[derive(Debug, Default)]
+struct Swept {
+    removed: u64,
+    failed: u64,
+    live_daemon: bool,
+}
+
+/// Walks every iceoryx2 node of the machine (`Node::list`): removes the stale resources of
+/// each dead one (its ports leave the services), waiting up to `STALE_WAIT` where another
+/// process is already removing it (iceoryx2's own sweep at node creation gives up at once
+/// then, leaving the dead daemon's server listed); and tells whether another live node has
+/// this daemon's name, i.e. a daemon serves the instance already.
+fn sweep(node: &Node<S>) -> Result<Swept, IpcError> {
+    let mut s = Swept::default();
+    Node::<S>::list(node.config(), |state| {
+        match state {
+            NodeState::Alive(v) => {
+                let same_name = v.details().as_ref().is_some_and(|d| d.name() == node.name());
+                s.live_daemon |= same_name && v.id() != node.id();
+            }
+            NodeState::Dead(d) => {
+                let id = *d.id();
+                match d.blocking_remove_stale_resources(STALE_WAIT) {
+                    Ok(()) => s.removed += 1,
+                    Err(e) => {
+                        warn!(node = ?id, error = ?e, "cannot remove a dead node");
+                        s.failed += 1;
+                    }
+                }
+            }
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ice("listing the iceoryx2 nodes"))?;
+    Ok(s)
 }
 
 fn take_requests(
