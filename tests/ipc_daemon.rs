@@ -90,7 +90,10 @@ impl Daemon {
         let t0 = Instant::now();
         while !d.log_text().contains(": serving") {
             if let Ok(Some(status)) = d.child.try_wait() {
-                panic!("the daemon exited ({status}) before serving:\n{}", d.log_text());
+                panic!(
+                    "the daemon exited ({status}) before serving:\n{}",
+                    d.log_text()
+                );
             }
             assert!(t0.elapsed() < TIMEOUT, "not serving:\n{}", d.log_text());
             std::thread::sleep(Duration::from_millis(50));
@@ -207,8 +210,8 @@ fn child_role() {
                 .unwrap_or(1);
             for k in 0..count {
                 let mut task = t.clone();
-                if k % every != 0 {
-                    if k % 2 == 0 {
+                if !k.is_multiple_of(every) {
+                    if k.is_multiple_of(2) {
                         task.domain = "sokoban".into();
                     } else {
                         task.init.push_str("\n(agentat nowhere)");
@@ -228,7 +231,7 @@ fn child_role() {
                 if r.status != Status::Planned {
                     continue;
                 }
-                match client.feedback(id, i % 2 == 0, Duration::from_secs(20)) {
+                match client.feedback(id, i.is_multiple_of(2), Duration::from_secs(20)) {
                     Ok(a) if a.status == AckStatus::Applied => println!("ack {}", a.seq),
                     Ok(a) => println!("not applied {:?}", a.status),
                     Err(e) => println!("feedback lost: {e}"),
@@ -243,11 +246,7 @@ fn child_role() {
 #[test]
 fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_survived() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let d = Daemon::start(
-        dir.path(),
-        &unique("err"),
-        "queue = 1\nmax_plan_tokens = 8",
-    );
+    let d = Daemon::start(dir.path(), &unique("err"), "queue = 1\nmax_plan_tokens = 8");
     let mut c = d.client();
     let good = task(0);
     let ask = |c: &Client, id: u64, t: &Task| c.plan(id, t, TIMEOUT).expect("answer");

@@ -54,7 +54,7 @@ fn soak_task(k: usize, plan_every: usize) -> (Task, &'static [Status]) {
     if k.is_multiple_of(plan_every) {
         // A full queue answers Busy: an answer too.
         (t, &[Status::Planned, Status::Busy])
-    } else if k % 2 == 0 {
+    } else if k.is_multiple_of(2) {
         t.domain = "sokoban".into();
         (t, &[Status::UnknownDomain])
     } else {
@@ -164,7 +164,14 @@ fn commit() -> String {
     };
     let head = git(&["rev-parse", "--short", "HEAD"]);
     let dirty = !git(&["status", "--porcelain", "--untracked-files=no"]).is_empty();
-    format!("{head}{}", if dirty { " (with uncommitted changes)" } else { "" })
+    format!(
+        "{head}{}",
+        if dirty {
+            " (with uncommitted changes)"
+        } else {
+            ""
+        }
+    )
 }
 
 fn cpu_model() -> String {
@@ -229,7 +236,14 @@ fn main() {
     };
     line("| requests | kind | overhead p50 µs | p99 µs | max µs |".into());
     line("| --- | --- | --- | --- | --- |".into());
-    let mut v = overheads(&c, refused, &unknown, Status::UnknownDomain, 1, Duration::ZERO);
+    let mut v = overheads(
+        &c,
+        refused,
+        &unknown,
+        Status::UnknownDomain,
+        1,
+        Duration::ZERO,
+    );
     let (p50, p99, max) = quantiles(&mut v);
     line(format!(
         "| {refused} | refused by the IPC thread (unknown domain), back to back | {p50:.1} | {p99:.1} | {max:.1} |"
@@ -241,7 +255,14 @@ fn main() {
         IDLE.as_millis()
     ));
     let t0 = Instant::now();
-    let mut v = overheads(&c, planned, &tiny(), Status::Planned, 1_000_000, Duration::ZERO);
+    let mut v = overheads(
+        &c,
+        planned,
+        &tiny(),
+        Status::Planned,
+        1_000_000,
+        Duration::ZERO,
+    );
     let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64;
     let (p50, p99, max) = quantiles(&mut v);
     line(format!(

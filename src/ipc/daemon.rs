@@ -353,7 +353,10 @@ fn sweep(node: &Node<S>) -> Result<Swept, IpcError> {
     Node::<S>::list(node.config(), |state| {
         match state {
             NodeState::Alive(v) => {
-                let same_name = v.details().as_ref().is_some_and(|d| d.name() == node.name());
+                let same_name = v
+                    .details()
+                    .as_ref()
+                    .is_some_and(|d| d.name() == node.name());
                 s.live_daemon |= same_name && v.id() != node.id();
             }
             NodeState::Dead(d) => {
