@@ -57,6 +57,14 @@ enum Command {
         /// Continue from the bundle folder's checkpoint/.
         #[arg(long)]
         resume: bool,
+        /// Where the training graph runs: cpu, or cuda[:N] (a build with --features cuda),
+        /// which also computes the features (no cache).
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Stop the optimization after this many seconds (the manifest records the steps
+        /// done).
+        #[arg(long)]
+        time_limit: Option<f64>,
     },
     /// Greedy plans from a bundle on a split, scored with the validator (CSR, CGC, Exe).
     Score {
@@ -83,6 +91,19 @@ enum Command {
         verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// The decoding constraint: none, grammar or applicable.
+        #[arg(long, default_value = "none")]
+        constrain: String,
+        /// Where the model runs: cpu or cuda[:N] (a build with --features cuda).
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Also write every problem's score and plan to this file as it comes, one JSON
+        /// object a line (a run cut short keeps what it scored).
+        #[arg(long)]
+        jsonl: Option<PathBuf>,
+        /// Tokens a task's part of the prompt may have.
+        #[arg(long, default_value_t = 1024)]
+        max_task_tokens: usize,
     },
     /// Continual evaluation on a suite (the paper's experiments): seeded orders, binary
     /// feedback only; writes eval/results/SUITE/CONFIG.{json,md} and rebuilds the summary
@@ -317,8 +338,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
             config,
             out,
             resume,
+            device,
+            time_limit,
         } => {
-            let r = train::train(&config, out.as_deref(), resume)?;
+            let opts = train::RunOptions {
+                out,
+                resume,
+                backend: device.parse()?,
+                time_limit_s: time_limit,
+            };
+            let r = train::train(&config, &opts)?;
             let t = &r.manifest.training;
             println!(
                 "{}: {} examples, {} steps in {:.0} s on {}; final ce {:.4}, vq {:.4}; {} of {} units used (perplexity {:.1}); fingerprint {}",
@@ -344,17 +373,34 @@ fn run(cli: Cli) -> Result<ExitCode> {
             record,
             verbose,
             threads,
+            constrain,
+            device,
+            jsonl,
+            max_task_tokens,
         } => {
             let opts = runtime::RuntimeOptions {
                 ablation: nesypr::decode::Ablation::WithoutCp,
                 without_memory: no_memory,
                 threads,
                 max_plan_tokens: max_tokens,
+                constrain: constrain.parse()?,
+                device: device.parse()?,
+                max_task_tokens,
                 ..runtime::RuntimeOptions::default()
+            };
+            let mut lines = match &jsonl {
+                Some(path) => Some(std::io::BufWriter::new(std::fs::File::create(path)?)),
+                None => None,
             };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
             let rows = train::score::score_bundle(&dir, &split, limit, opts, record, &mut |p| {
+                if let Some(w) = lines.as_mut() {
+                    use std::io::Write;
+                    let line = serde_json::to_string(p).unwrap_or_default();
+                    // A line that cannot be written is lost, not the run.
+                    let _ = writeln!(w, "{line}").and_then(|()| w.flush());
+                }
                 if verbose {
                     eprintln!(
                         "{} {} ({}/{} executable):\n{}",

@@ -95,6 +95,9 @@ pub struct Training {
     /// usage (exp of the entropy).
     pub units_used: usize,
     pub unit_perplexity: f64,
+    /// Mean cross-entropy over the held-out validation problems (the config's `val`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_ce: Option<f64>,
 }
 
 /// The manifest of a bundle.

@@ -43,32 +43,49 @@ struct Block {
     w_down: Tensor,
 }
 
-/// The frozen base model above the first memory layer.
+/// The frozen base model from block `first` up, on one device. Loaded from block 0 it
+/// also holds the token embedding and computes an example's [`Batch`] itself
+/// ([`FrozenTop::extract`]), so that a GPU needs no features from the host.
 pub struct FrozenTop {
     cfg: Config,
     /// Index of the first block in `blocks`.
     first: usize,
     blocks: Vec<Block>,
+    /// The token embedding (vocab × D), when `first` is 0.
+    embed: Option<Tensor>,
     out_norm: Tensor,
     /// Output head, transposed: D × vocab.
     output: Tensor,
     inv_freq: Vec<f32>,
     dtype: DType,
+    dev: Device,
+}
+
+/// Rotary tables and the additive attention mask of one batch, shared by every block.
+struct Positions {
+    /// (B × rows × 1 × hd/2) each.
+    cos: Tensor,
+    sin: Tensor,
+    /// (B × 1 × rows × (Wmax + rows)).
+    mask: Tensor,
 }
 
 impl FrozenTop {
     /// Takes GGUF-named f32 tensors (`blk.N.*` for N ≥ `first`, `output_norm.weight`,
-    /// `output.weight` or the tied `token_embd.weight`, optional `rope_freqs.weight`).
+    /// `output.weight` or the tied `token_embd.weight`, optional `rope_freqs.weight`;
+    /// `token_embd.weight` is kept as the embedding when `first` is 0) and moves them to
+    /// `dev`.
     pub fn from_tensors(
         cfg: &Config,
         first: usize,
         t: &HashMap<String, Tensor>,
         dtype: DType,
+        dev: &Device,
     ) -> Result<Self, MemoryError> {
         let get = |n: &str| -> Result<Tensor, MemoryError> {
             t.get(n)
                 .ok_or_else(|| MemoryError::Config(format!("base tensor {n} is missing")))
-                .and_then(|x| Ok(x.to_dtype(dtype)?))
+                .and_then(|x| Ok(x.to_dtype(dtype)?.to_device(dev)?))
         };
         let tr = |n: &str| -> Result<Tensor, MemoryError> { Ok(get(n)?.t()?.contiguous()?) };
         let mut blocks = Vec::new();
@@ -101,6 +118,11 @@ impl FrozenTop {
         } else {
             tr("token_embd.weight")?
         };
+        let embed = if first == 0 {
+            Some(get("token_embd.weight")?)
+        } else {
+            None
+        };
         let hd = cfg.head_dim;
         let factors = match t.get("rope_freqs.weight") {
             Some(f) => Some(f.to_dtype(DType::F32)?.to_vec1::<f32>()?),
@@ -116,10 +138,12 @@ impl FrozenTop {
             cfg: cfg.clone(),
             first,
             blocks,
+            embed,
             out_norm: get("output_norm.weight")?,
             output,
             inv_freq,
             dtype,
+            dev: dev.clone(),
         })
     }
 
@@ -129,6 +153,7 @@ impl FrozenTop {
         cfg: &Config,
         first: usize,
         dtype: DType,
+        dev: &Device,
     ) -> Result<Self, MemoryError> {
         use candle_core::quantized::gguf_file;
         let file = path.display().to_string();
@@ -150,7 +175,8 @@ impl FrozenTop {
                 None => true,
             };
             if !wanted
-                || (name == "token_embd.weight"
+                || (first > 0
+                    && name == "token_embd.weight"
                     && content.tensor_infos.contains_key("output.weight"))
             {
                 continue;
@@ -160,65 +186,98 @@ impl FrozenTop {
                 .map_err(|e| err(e.to_string()))?;
             t.insert(name, q.dequantize(&Device::Cpu)?);
         }
-        Self::from_tensors(cfg, first, &t, dtype)
+        Self::from_tensors(cfg, first, &t, dtype, dev)
     }
 
     pub fn first(&self) -> usize {
         self.first
     }
 
-    /// Rotary cos and sin of positions `start..start + n`: two (n × hd/2) tensors.
-    fn rope_tables(&self, start: usize, n: usize) -> Result<(Tensor, Tensor), MemoryError> {
-        let h = self.inv_freq.len();
-        let (mut c, mut s) = (Vec::with_capacity(n * h), Vec::with_capacity(n * h));
-        for p in start..start + n {
-            for f in &self.inv_freq {
-                let (sn, cs) = (p as f32 * f).sin_cos();
-                c.push(cs);
-                s.push(sn);
-            }
-        }
-        let dev = &Device::Cpu;
-        Ok((
-            Tensor::from_vec(c, (n, 1, h), dev)?.to_dtype(self.dtype)?,
-            Tensor::from_vec(s, (n, 1, h), dev)?.to_dtype(self.dtype)?,
-        ))
+    pub fn device(&self) -> &Device {
+        &self.dev
     }
 
-    /// x (n × heads × hd) rotated.
-    fn rope(&self, x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor, MemoryError> {
-        let (n, heads, hd) = x.dims3()?;
-        let half = hd / 2;
-        let (x0, x1) = match self.cfg.rope_style {
-            RopeStyle::Interleaved => {
-                let x = x.reshape((n, heads, half, 2))?;
-                (
-                    x.narrow(3, 0, 1)?.squeeze(3)?,
-                    x.narrow(3, 1, 1)?.squeeze(3)?,
-                )
-            }
-            RopeStyle::Halves => (x.narrow(2, 0, half)?, x.narrow(2, half, half)?),
+    /// Rotary tables for rows at positions `w[b] + i` (i < `rows`) of each example `b`,
+    /// and the mask over `wmax` prompt keys (those of example `b` below `w[b]` valid) and
+    /// the rows' own keys (causal).
+    /// When every example starts at the same position, the tables have one row for all.
+    fn positions(&self, w: &[usize], wmax: usize, rows: usize) -> Result<Positions, MemoryError> {
+        let h = self.inv_freq.len();
+        let w = if w.windows(2).all(|p| p[0] == p[1]) {
+            &w[..w.len().min(1)]
+        } else {
+            w
         };
-        let o0 = (x0.broadcast_mul(cos)? - x1.broadcast_mul(sin)?)?;
-        let o1 = (x0.broadcast_mul(sin)? + x1.broadcast_mul(cos)?)?;
-        Ok(match self.cfg.rope_style {
-            RopeStyle::Interleaved => Tensor::stack(&[o0, o1], 3)?.reshape((n, heads, hd))?,
-            RopeStyle::Halves => Tensor::cat(&[o0, o1], 2)?,
+        let bs = w.len();
+        let (mut c, mut s) = (
+            Vec::with_capacity(bs * rows * h),
+            Vec::with_capacity(bs * rows * h),
+        );
+        for &start in w {
+            for p in start..start + rows {
+                for f in &self.inv_freq {
+                    let (sn, cs) = (p as f32 * f).sin_cos();
+                    c.push(cs);
+                    s.push(sn);
+                }
+            }
+        }
+        let n = wmax + rows;
+        let mut mask = Vec::with_capacity(bs * rows * n);
+        for &wb in w {
+            for i in 0..rows {
+                mask.extend(
+                    (0..n)
+                        .map(|j| Batch::mask_value(if j < wmax { j < wb } else { j - wmax <= i })),
+                );
+            }
+        }
+        let up = |v: Vec<f32>, shape: &[usize]| -> Result<Tensor, MemoryError> {
+            Ok(Tensor::from_vec(v, shape, &self.dev)?.to_dtype(self.dtype)?)
+        };
+        Ok(Positions {
+            cos: up(c, &[bs, rows, 1, h])?,
+            sin: up(s, &[bs, rows, 1, h])?,
+            mask: up(mask, &[bs, 1, rows, n])?,
         })
     }
 
-    /// Block `b` (absolute index) on the plan rows `x` (P × D) at positions W.., over the
-    /// prompt's keys and values `kv` (W × kv_dim, keys already rotated).
+    /// x (B × rows × heads × hd) rotated.
+    fn rope(&self, x: &Tensor, pos: &Positions) -> Result<Tensor, MemoryError> {
+        let (bs, n, heads, hd) = x.dims4()?;
+        let half = hd / 2;
+        let (x0, x1) = match self.cfg.rope_style {
+            RopeStyle::Interleaved => {
+                let x = x.reshape((bs, n, heads, half, 2))?;
+                (
+                    x.narrow(4, 0, 1)?.squeeze(4)?,
+                    x.narrow(4, 1, 1)?.squeeze(4)?,
+                )
+            }
+            RopeStyle::Halves => (x.narrow(3, 0, half)?, x.narrow(3, half, half)?),
+        };
+        let (cos, sin) = (&pos.cos, &pos.sin);
+        let o0 = (x0.broadcast_mul(cos)? - x1.broadcast_mul(sin)?)?;
+        let o1 = (x0.broadcast_mul(sin)? + x1.broadcast_mul(cos)?)?;
+        Ok(match self.cfg.rope_style {
+            RopeStyle::Interleaved => Tensor::stack(&[o0, o1], 4)?.reshape((bs, n, heads, hd))?,
+            RopeStyle::Halves => Tensor::cat(&[o0, o1], 3)?,
+        })
+    }
+
+    /// Block `b` (absolute index) on the rows `x` (B × P × D) placed by `pos`, over the
+    /// prompt's keys and values `kv` (B × Wmax × kv_dim, keys already rotated), if any.
+    /// Returns the rows' output and their own rotated keys and values (B × P × kv_dim).
     fn block(
         &self,
         b: usize,
         x: &Tensor,
-        w: usize,
-        kv: (&Tensor, &Tensor),
-    ) -> Result<Tensor, MemoryError> {
+        pos: &Positions,
+        kv: Option<(&Tensor, &Tensor)>,
+    ) -> Result<(Tensor, Tensor, Tensor), MemoryError> {
         let c = &self.cfg;
         let blk = &self.blocks[b - self.first];
-        let p = x.dim(0)?;
+        let (bs, p, _) = x.dims3()?;
         let (h, kvh, hd) = (c.heads, c.kv_heads, c.head_dim);
         let xn = rms_norm(x, &blk.attn_norm, c.rms_eps)?;
         let (mut q, mut k, mut v) = (
@@ -231,47 +290,274 @@ impl FrozenTop {
             k = k.broadcast_add(bk)?;
             v = v.broadcast_add(bv)?;
         }
-        let (cos, sin) = self.rope_tables(w, p)?;
-        let q = self.rope(&q.reshape((p, h, hd))?, &cos, &sin)?;
-        let k = self.rope(&k.reshape((p, kvh, hd))?, &cos, &sin)?;
-        let k = Tensor::cat(&[kv.0.reshape((w, kvh, hd))?, k], 0)?;
-        let v = Tensor::cat(&[kv.1.reshape((w, kvh, hd))?, v.reshape((p, kvh, hd))?], 0)?;
-        let n = w + p;
-        // (n, kvh, hd) → (h, n, hd), head j reading kv head j / group.
-        let expand = |t: Tensor| -> Result<Tensor, MemoryError> {
-            Ok(t.transpose(0, 1)?
-                .unsqueeze(1)?
-                .broadcast_as((kvh, h / kvh, n, hd))?
-                .contiguous()?
-                .reshape((h, n, hd))?)
+        let q = self.rope(&q.reshape((bs, p, h, hd))?, pos)?;
+        let k = self.rope(&k.reshape((bs, p, kvh, hd))?, pos)?;
+        let v = v.reshape((bs, p, kvh, hd))?;
+        let (k_all, v_all) = match kv {
+            Some((pk, pv)) => {
+                let w = pk.dim(1)?;
+                (
+                    Tensor::cat(&[pk.reshape((bs, w, kvh, hd))?, k.clone()], 1)?,
+                    Tensor::cat(&[pv.reshape((bs, w, kvh, hd))?, v.clone()], 1)?,
+                )
+            }
+            None => (k.clone(), v.clone()),
         };
-        let (k, v) = (expand(k)?, expand(v)?);
-        let q = q.transpose(0, 1)?.contiguous()?; // (h, p, hd)
-        let scores = (q.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?;
-        let mask: Vec<f32> = (0..p)
-            .flat_map(|i| (0..n).map(move |j| if j > w + i { -1e9 } else { 0.0 }))
-            .collect();
-        let mask = Tensor::from_vec(mask, (p, n), &Device::Cpu)?.to_dtype(self.dtype)?;
-        let att = softmax_last(&scores.broadcast_add(&mask)?)?;
+        let n = k_all.dim(1)?;
+        // (B, n, kvh, hd) → (B, h, n, hd), head j reading kv head j / group.
+        let expand = |t: Tensor| -> Result<Tensor, MemoryError> {
+            Ok(t.transpose(1, 2)?
+                .unsqueeze(2)?
+                .broadcast_as((bs, kvh, h / kvh, n, hd))?
+                .contiguous()?
+                .reshape((bs, h, n, hd))?)
+        };
+        let (ke, ve) = (expand(k_all)?, expand(v_all)?);
+        let q = q.transpose(1, 2)?.contiguous()?; // (B, h, P, hd)
+        let scores = (q.matmul(&ke.t()?)? * (1.0 / (hd as f64).sqrt()))?;
+        let att = softmax_last(&scores.broadcast_add(&pos.mask)?)?;
         let o = att
-            .matmul(&v)?
-            .transpose(0, 1)?
+            .matmul(&ve)?
+            .transpose(1, 2)?
             .contiguous()?
-            .reshape((p, h * hd))?;
+            .reshape((bs, p, h * hd))?;
         let x = (x + frozen(&o, &blk.wo)?)?;
         let xn = rms_norm(&x, &blk.ffn_norm, c.rms_eps)?;
         let g = frozen(&xn, &blk.w_gate)?;
         let u = frozen(&xn, &blk.w_up)?;
         let a = (g.clone() * sigmoid(&g)?)?.mul(&u)?;
-        Ok((x + frozen(&a, &blk.w_down)?)?)
+        let kvd = kvh * hd;
+        Ok((
+            (x + frozen(&a, &blk.w_down)?)?,
+            k.reshape((bs, p, kvd))?,
+            v.reshape((bs, p, kvd))?,
+        ))
     }
 
-    /// Logits of the plan rows (P × vocab).
+    /// Logits of the plan rows (B × P × vocab).
     fn head(&self, x: &Tensor) -> Result<Tensor, MemoryError> {
         frozen(
             &rms_norm(x, &self.out_norm, self.cfg.rms_eps)?,
             &self.output,
         )
+    }
+
+    /// The [`Batch`] of token examples, computed here by the base model without memory
+    /// (what [`extract`] gets from the CPU backbone, for a whole batch in one pass): each
+    /// example is prefix ++ task ++ plan with the plan marker at `plan_start` and the
+    /// shared prefix's length `from` (rows before it do not write memory). Needs a top
+    /// loaded from block 0.
+    pub fn extract(
+        &self,
+        cfg: &MemoryConfig,
+        examples: &[TokenExample],
+    ) -> Result<Batch, MemoryError> {
+        let Some(embed) = &self.embed else {
+            return Err(MemoryError::Config(
+                "extracting features needs the base model from block 0".into(),
+            ));
+        };
+        if examples.is_empty() {
+            return Err(MemoryError::Hook("an empty batch".into()));
+        }
+        for e in examples {
+            if e.from >= e.plan_start || e.plan_start + 2 > e.tokens.len() {
+                return Err(MemoryError::Hook(format!(
+                    "example of {} tokens, plan marker at {}, prefix of {}: need prompt \
+                     tokens after the prefix, a marker and at least one plan token",
+                    e.tokens.len(),
+                    e.plan_start,
+                    e.from
+                )));
+            }
+        }
+        let bs = examples.len();
+        let n = examples
+            .iter()
+            .map(|e| e.tokens.len() - 1)
+            .max()
+            .unwrap_or(0);
+        let mut ids = vec![0u32; bs * n];
+        for (row, e) in ids.chunks_exact_mut(n).zip(examples) {
+            row[..e.tokens.len() - 1].copy_from_slice(&e.tokens[..e.tokens.len() - 1]);
+        }
+        let ids = Tensor::from_vec(ids, bs * n, &self.dev)?;
+        let mut x = embed
+            .index_select(&ids, 0)?
+            .reshape((bs, n, self.cfg.hidden))?;
+        // Every example starts at 0 (one table for all); right padding: causal rows never
+        // see it.
+        let pos = self.positions(&[0], 0, n)?;
+        let w: Vec<usize> = examples.iter().map(|e| e.plan_start).collect();
+        let wmax = w.iter().copied().max().unwrap_or(0);
+        let pl: Vec<usize> = examples
+            .iter()
+            .map(|e| e.tokens.len() - 1 - e.plan_start)
+            .collect();
+        let pmax = pl.iter().copied().max().unwrap_or(0);
+        let (mut prompt, mut kv, mut plan) = (Vec::new(), Vec::new(), None);
+        let first = cfg.layers[0];
+        for b in 0..self.cfg.layers {
+            let (y, k, v) = self.block(b, &x, &pos, None)?;
+            x = y;
+            if b > first {
+                kv.push((k.narrow(1, 0, wmax)?, v.narrow(1, 0, wmax)?));
+            }
+            if cfg.slot_of(b).is_some() {
+                prompt.push(x.clone());
+            }
+            if b == first {
+                let rows = (0..bs)
+                    .map(|i| {
+                        x.narrow(0, i, 1)?.narrow(1, w[i], pl[i])?.pad_with_zeros(
+                            1,
+                            0,
+                            pmax - pl[i],
+                        )
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                plan = Some(Tensor::cat(&rows, 0)?);
+            }
+        }
+        let plan = plan.ok_or_else(|| MemoryError::Config("no memory layer".into()))?;
+        let mask: Vec<f32> = examples
+            .iter()
+            .flat_map(|e| (0..n).map(move |j| Batch::mask_value(e.from <= j && j < e.plan_start)))
+            .collect();
+        let targets: Vec<Vec<u32>> = examples
+            .iter()
+            .map(|e| e.tokens[e.plan_start + 1..].to_vec())
+            .collect();
+        Batch::assemble(self, w, plan, kv, prompt, mask, n, &targets)
+    }
+}
+
+/// One training example as tokens: prefix ++ task ++ plan, the plan marker's position and
+/// the shared prefix's length.
+#[derive(Debug, Clone)]
+pub struct TokenExample {
+    pub tokens: Vec<u32>,
+    pub plan_start: usize,
+    pub from: usize,
+}
+
+/// A batch of examples as the graph takes them, on the top's device, padded to the
+/// longest example and masked.
+pub struct Batch {
+    /// Per example: the prompt length W (the plan marker's position).
+    w: Vec<usize>,
+    /// Per example: its plan rows P.
+    p: Vec<usize>,
+    /// The plan rows after the first memory layer's block (B × Pmax × D, zero-padded).
+    plan: Tensor,
+    /// Per block above the first memory layer: the prompt's rotated keys and values
+    /// (B × Wmax × kv_dim).
+    kv: Vec<(Tensor, Tensor)>,
+    /// Per memory layer: the rows that may write memory (B × T × D).
+    prompt: Vec<Tensor>,
+    /// Additive mask of those rows (B × 1 × T): 0 where a row writes, −1e9 elsewhere.
+    write_mask: Tensor,
+    /// Targets (B × Pmax × 1) and per-row CE weights (B × Pmax: 1/P on an example's
+    /// rows, 0 on padding).
+    targets: Tensor,
+    weights: Tensor,
+}
+
+impl Batch {
+    /// The additive mask entry of a key a row may (0) or may not (−1e9) attend to.
+    fn mask_value(ok: bool) -> f32 {
+        if ok { 0.0 } else { -1e9 }
+    }
+
+    /// The batch of examples whose features the CPU backbone computed ([`extract`]).
+    pub fn from_features(top: &FrozenTop, fs: &[&Features]) -> Result<Self, MemoryError> {
+        let (d, kvd) = (top.cfg.hidden, top.cfg.kv_dim());
+        let bs = fs.len();
+        let w: Vec<usize> = fs.iter().map(|f| f.plan_start).collect();
+        let wmax = w.iter().copied().max().unwrap_or(0);
+        let pmax = fs.iter().map(|f| f.targets.len()).max().unwrap_or(0);
+        let layers = fs.first().map_or(0, |f| f.prompt.len());
+        let tmax = fs
+            .iter()
+            .map(|f| f.prompt.first().map_or(0, |p| p.len() / d))
+            .max()
+            .unwrap_or(0);
+        // Each example's rows into a zero-padded B × rows × width block on the device.
+        let pad = |rows: usize, width: usize, get: &dyn Fn(&Features) -> &[f32]| {
+            let mut v = vec![0f32; bs * rows * width];
+            for (dst, f) in v.chunks_exact_mut(rows * width).zip(fs) {
+                let src = get(f);
+                dst[..src.len()].copy_from_slice(src);
+            }
+            Tensor::from_vec(v, (bs, rows, width), &top.dev)?.to_dtype(top.dtype)
+        };
+        let plan = pad(pmax, d, &|f| &f.plan)?;
+        let blocks = fs.first().map_or(0, |f| f.kv.len());
+        let kv = (0..blocks)
+            .map(|b| {
+                Ok((
+                    pad(wmax, kvd, &|f| &f.kv[b].0)?,
+                    pad(wmax, kvd, &|f| &f.kv[b].1)?,
+                ))
+            })
+            .collect::<Result<Vec<_>, MemoryError>>()?;
+        let prompt = (0..layers)
+            .map(|i| pad(tmax, d, &|f| &f.prompt[i]))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mask: Vec<f32> = fs
+            .iter()
+            .flat_map(|f| {
+                let t = f.prompt.first().map_or(0, |p| p.len() / d);
+                (0..tmax).map(move |j| Self::mask_value(j < t))
+            })
+            .collect();
+        let targets: Vec<Vec<u32>> = fs.iter().map(|f| f.targets.clone()).collect();
+        Self::assemble(top, w, plan, kv, prompt, mask, tmax, &targets)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        top: &FrozenTop,
+        w: Vec<usize>,
+        plan: Tensor,
+        kv: Vec<(Tensor, Tensor)>,
+        prompt: Vec<Tensor>,
+        mask: Vec<f32>,
+        t: usize,
+        targets: &[Vec<u32>],
+    ) -> Result<Self, MemoryError> {
+        let bs = w.len();
+        let pmax = plan.dim(1)?;
+        let (mut tg, mut wt) = (vec![0u32; bs * pmax], vec![0f32; bs * pmax]);
+        for (i, t) in targets.iter().enumerate() {
+            tg[i * pmax..i * pmax + t.len()].copy_from_slice(t);
+            wt[i * pmax..i * pmax + t.len()].fill(1.0 / t.len().max(1) as f32);
+        }
+        let dev = &top.dev;
+        Ok(Self {
+            p: targets.iter().map(Vec::len).collect(),
+            w,
+            plan,
+            kv,
+            prompt,
+            write_mask: Tensor::from_vec(mask, (bs, 1, t), dev)?.to_dtype(top.dtype)?,
+            targets: Tensor::from_vec(tg, (bs, pmax, 1), dev)?,
+            weights: Tensor::from_vec(wt, (bs, pmax), dev)?.to_dtype(top.dtype)?,
+        })
+    }
+
+    /// Examples in the batch.
+    pub fn len(&self) -> usize {
+        self.w.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.w.is_empty()
+    }
+
+    /// Plan rows of each example.
+    pub fn plan_rows(&self) -> &[usize] {
+        &self.p
     }
 }
 
@@ -291,6 +577,7 @@ impl MemoryVars {
         cfg: MemoryConfig,
         tensors: &[(String, Vec<usize>, Vec<f32>)],
         dtype: DType,
+        dev: &Device,
     ) -> Result<Self, MemoryError> {
         let mut vars = Vec::new();
         let mut book = None;
@@ -299,8 +586,7 @@ impl MemoryVars {
                 book = Some(values.clone());
                 continue;
             }
-            let t = Tensor::from_vec(values.clone(), shape.as_slice(), &Device::Cpu)?
-                .to_dtype(dtype)?;
+            let t = Tensor::from_vec(values.clone(), shape.as_slice(), dev)?.to_dtype(dtype)?;
             vars.push((name.clone(), Var::from_tensor(&t)?));
         }
         let book = book.ok_or_else(|| MemoryError::Config("no procedure-book tensor".into()))?;
@@ -357,20 +643,23 @@ impl MemoryVars {
     }
 }
 
-/// One layer's working memory as the graph computed it.
+/// One layer's working memory as the graph computed it, for the whole batch.
 pub struct Written {
-    /// M as values (S × D), for the EMA update.
+    /// M as values (B × S × D), for the EMA update.
     pub m: Vec<f32>,
+    /// The codes of R (B × S × q).
     pub codes: Vec<u8>,
 }
 
-/// The losses of one example.
+/// The losses of one batch.
 pub struct Losses {
-    /// Mean cross-entropy over the plan tokens (a scalar tensor).
+    /// Cross-entropy over the plan tokens, the mean over the batch of each example's mean
+    /// (a scalar tensor).
     pub ce: Tensor,
     /// Σ over layers of mean ‖M − sg(R)‖² (the commitment term; its codebook twin
     /// ‖sg(M) − R‖² has the same value and no gradient here, C being updated by EMA).
     pub vq: Tensor,
+    /// Per memory layer.
     pub written: Vec<Written>,
 }
 
@@ -381,38 +670,37 @@ pub enum Vq {
     Constant,
 }
 
-/// Runs one example through memory and the frozen top; returns the losses and, per plan
-/// row, the logits (P × vocab).
+/// Runs a batch through memory and the frozen top; returns the losses and the plan rows'
+/// logits (B × Pmax × vocab; rows past an example's plan are padding).
 pub fn forward(
     top: &FrozenTop,
     mem: &MemoryVars,
-    f: &Features,
+    batch: &Batch,
     vq_mode: Vq,
 ) -> Result<(Losses, Tensor), MemoryError> {
-    let (cfg, dev, dt) = (&mem.cfg, &Device::Cpu, mem.dtype);
-    let (d, a, w) = (cfg.hidden, cfg.key_dim, f.plan_start);
-    let p = f.targets.len();
-    let mut x = Tensor::from_vec(f.plan.clone(), (p, d), dev)?.to_dtype(dt)?;
+    let (cfg, dev, dt) = (&mem.cfg, &top.dev, mem.dtype);
+    let (d, a) = (cfg.hidden, cfg.key_dim);
+    let bs = batch.len();
+    let mut x = batch.plan.to_dtype(dt)?;
+    let pmax = x.dim(1)?;
+    let wmax = batch.kv.first().map_or(0, |(k, _)| k.dim(1).unwrap_or(0));
+    let pos = top.positions(&batch.w, wmax, pmax)?;
     let mut vq_loss = Tensor::zeros((), dt, dev)?;
     let mut written = Vec::new();
     for b in cfg.layers[0]..top.cfg.layers {
         if b > cfg.layers[0] {
-            let (k, v) = &f.kv[b - cfg.layers[0] - 1];
-            let k = Tensor::from_vec(k.clone(), (w, top.cfg.kv_dim()), dev)?.to_dtype(dt)?;
-            let v = Tensor::from_vec(v.clone(), (w, top.cfg.kv_dim()), dev)?.to_dtype(dt)?;
-            x = top.block(b, &x, w, (&k, &v))?;
+            let (k, v) = &batch.kv[b - cfg.layers[0] - 1];
+            x = top.block(b, &x, &pos, Some((k, v)))?.0;
         }
         let Some(i) = cfg.slot_of(b) else { continue };
-        let rows = f.prompt[i].len() / d;
-        let h = Tensor::from_vec(f.prompt[i].clone(), (rows, d), dev)?.to_dtype(dt)?;
         let params = mem.layer(i);
-        let m = write_memory(&params, &h, a)?;
+        let m = write_memory(&params, &batch.prompt[i], a, Some(&batch.write_mask))?;
         // R = VQ(M), chunk by chunk.
         let mv: Vec<f32> = m.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let mut codes = vec![0u8; cfg.slots * cfg.chunks()];
+        let mut codes = vec![0u8; bs * cfg.slots * cfg.chunks()];
         let mut rv = vec![0f32; mv.len()];
         vq::quantize(&mem.book, cfg.unit_dim, &mv, &mut codes, &mut rv);
-        let r = Tensor::from_vec(rv, (cfg.slots, d), dev)?.to_dtype(dt)?;
+        let r = Tensor::from_vec(rv, (bs, cfg.slots, d), dev)?.to_dtype(dt)?;
         vq_loss = (vq_loss + (&m - &r)?.sqr()?.mean_all()?)?;
         let r = match vq_mode {
             Vq::StraightThrough => (&m + (&r - &m)?.detach())?,
@@ -423,12 +711,12 @@ pub fn forward(
         written.push(Written { m: mv, codes });
     }
     let logits = top.head(&x)?;
-    let targets = Tensor::from_vec(f.targets.clone(), (p, 1), dev)?;
     let max = logits.max_keepdim(D::Minus1)?.detach();
     let shifted = logits.broadcast_sub(&max)?;
     let lse = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
-    let picked = shifted.gather(&targets, 1)?;
-    let ce = (lse - picked)?.mean_all()?;
+    let picked = shifted.gather(&batch.targets, 2)?;
+    let rows = (lse - picked)?.squeeze(2)?;
+    let ce = ((rows * &batch.weights)?.sum_all()? / bs as f64)?;
     Ok((
         Losses {
             ce,
@@ -439,11 +727,22 @@ pub fn forward(
     ))
 }
 
-/// `x · w` for a frozen base weight `w` (in × out). candle's own matmul backward also
-/// computes the gradient of `w` (in × out per product: for the output head that is
-/// D × vocab, most of a step's time); here only `x` gets one.
+/// `x · w` for a frozen base weight `w` (in × out), over the last dimension of `x`.
+/// candle's own matmul backward also computes the gradient of `w` (in × out per product:
+/// for the output head that is D × vocab, most of a CPU step's time); on the CPU only `x`
+/// gets one. On a GPU that product is cheap and the plain matmul runs.
 fn frozen(x: &Tensor, w: &Tensor) -> Result<Tensor, MemoryError> {
-    Ok(x.contiguous()?.apply_op1(FrozenMatmul(w.clone()))?)
+    let mut dims = x.dims().to_vec();
+    let k = dims.pop().unwrap_or(1);
+    let rows = x.elem_count() / k.max(1);
+    let x2 = x.contiguous()?.reshape((rows, k))?;
+    let y = if x.device().is_cpu() {
+        x2.apply_op1(FrozenMatmul(w.clone()))?
+    } else {
+        x2.matmul(w)?
+    };
+    dims.push(w.dim(1)?);
+    Ok(y.reshape(dims)?)
 }
 
 /// The custom op of [`frozen`]: holds the weight, differentiates only its argument.
@@ -515,27 +814,33 @@ pub(crate) struct MemLayer<'a> {
     pub w_o: &'a Tensor,
 }
 
-/// The write (Eq. 3-4) from the prompt's hidden states `h` (rows × D): U =
+/// The write (Eq. 3-4) from the prompt's hidden states `h` (rows × D, or B × rows × D
+/// with an additive `mask` B × 1 × rows choosing the rows that write): U =
 /// softmax(n(E)W_qw (n(H)W_kw)ᵀ/√a) n(H)W_vw; g = σ(UW_up + b_up); M = g⊙U + (1−g)⊙E.
 pub(crate) fn write_memory(
     p: &MemLayer<'_>,
     h: &Tensor,
     key_dim: usize,
+    mask: Option<&Tensor>,
 ) -> Result<Tensor, MemoryError> {
     let scale = 1.0 / (key_dim as f64).sqrt();
     let hn = norm(h)?;
     let qw = norm(p.slots)?.matmul(p.w_qw)?;
-    let kw = hn.matmul(p.w_kw)?;
-    let att = softmax_last(&(qw.matmul(&kw.t()?)? * scale)?)?;
+    let kw = hn.broadcast_matmul(p.w_kw)?;
+    let mut scores = (qw.broadcast_matmul(&kw.t()?)? * scale)?;
+    if let Some(mask) = mask {
+        scores = scores.broadcast_add(mask)?;
+    }
+    let att = softmax_last(&scores)?;
     // (att · n(H)) · W_vw: S × T × D + S × D × D products instead of T × D × D.
-    let u = att.matmul(&hn)?.matmul(p.w_vw)?;
-    let g = sigmoid(&u.matmul(p.w_up)?.broadcast_add(p.b_up)?)?;
-    Ok(((&g * &u)? + (g.affine(-1.0, 1.0)? * p.slots)?)?)
+    let u = att.matmul(&hn)?.broadcast_matmul(p.w_vw)?;
+    let g = sigmoid(&u.broadcast_matmul(p.w_up)?.broadcast_add(p.b_up)?)?;
+    Ok(((&g * &u)? + g.affine(-1.0, 1.0)?.broadcast_mul(p.slots)?)?)
 }
 
-/// The read keys n(M)·W_kr (S × a), computed once per written M.
+/// The read keys n(M)·W_kr (S × a, or B × S × a), computed once per written M.
 pub(crate) fn read_keys(p: &MemLayer<'_>, m: &Tensor) -> Result<Tensor, MemoryError> {
-    Ok(norm(m)?.matmul(p.w_kr)?)
+    Ok(norm(m)?.broadcast_matmul(p.w_kr)?)
 }
 
 /// The gated read (Eq. 7) of the plan rows `x` (P × D, or B × P × D with `r` B × S × D):

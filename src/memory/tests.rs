@@ -182,10 +182,13 @@ fn hook_matches_the_training_graph() {
 
     let mut scratch = model.scratch(16, 1);
     let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, w_len).unwrap();
-    let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32).unwrap();
-    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32).unwrap();
-    let (losses, logits) = graph::forward(&top, &vars, &f, Vq::StraightThrough).unwrap();
-    let want: Vec<Vec<f32>> = logits.to_vec2().unwrap();
+    let cpu = &Device::Cpu;
+    let top =
+        FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32, cpu).unwrap();
+    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32, cpu).unwrap();
+    let batch = graph::Batch::from_features(&top, &[&f]).unwrap();
+    let (losses, logits) = graph::forward(&top, &vars, &batch, Vq::StraightThrough).unwrap();
+    let want: Vec<Vec<f32>> = logits.squeeze(0).unwrap().to_vec2().unwrap();
     // Same codes in both paths.
     let per_layer = cfg.slots * cfg.chunks();
     assert_eq!(
@@ -313,10 +316,13 @@ fn gradients_match_finite_differences() {
     let (tokens, w_len) = example();
     let mut scratch = model.scratch(16, 1);
     let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, w_len).unwrap();
-    let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F64).unwrap();
-    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F64).unwrap();
+    let cpu = &Device::Cpu;
+    let top =
+        FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F64, cpu).unwrap();
+    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F64, cpu).unwrap();
+    let batch = graph::Batch::from_features(&top, &[&f]).unwrap();
     let loss = |v: &MemoryVars| -> Tensor {
-        let (l, _) = graph::forward(&top, v, &f, Vq::Constant).unwrap();
+        let (l, _) = graph::forward(&top, v, &batch, Vq::Constant).unwrap();
         (l.ce + (l.vq * 0.5).unwrap()).unwrap()
     };
     let grads = loss(&vars).backward().unwrap();
@@ -350,4 +356,108 @@ fn gradients_match_finite_differences() {
             );
         }
     }
+}
+
+/// Losses and logits of `batch`, as values.
+fn run(top: &FrozenTop, vars: &MemoryVars, batch: &graph::Batch) -> (f32, f32, Vec<Vec<Vec<f32>>>) {
+    let (l, logits) = graph::forward(top, vars, batch, Vq::Constant).unwrap();
+    (
+        l.ce.to_scalar().unwrap(),
+        l.vq.to_scalar().unwrap(),
+        logits.to_vec3().unwrap(),
+    )
+}
+
+#[test]
+fn a_batch_is_the_mean_of_its_examples() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    let t = tiny_gguf(&path, 9);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    let cpu = &Device::Cpu;
+    let top =
+        FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32, cpu).unwrap();
+    let vars = MemoryVars::new(cfg.clone(), &live_weights(&cfg, 3), DType::F32, cpu).unwrap();
+    let mut scratch = model.scratch(16, 1);
+    // Two examples of other prompt and plan lengths.
+    let (a, wa) = example();
+    let b: Vec<u32> = (0..27u32).map(|i| (i * 11 + 3) % VOCAB as u32).collect();
+    let fa = graph::extract(&model, &mut scratch, &cfg, None, &a, wa).unwrap();
+    let fb = graph::extract(&model, &mut scratch, &cfg, None, &b, 22).unwrap();
+    let one = |f: &graph::Features| {
+        run(
+            &top,
+            &vars,
+            &graph::Batch::from_features(&top, &[f]).unwrap(),
+        )
+    };
+    let (ca, va, la) = one(&fa);
+    let (cb, vb, lb) = one(&fb);
+    let batch = graph::Batch::from_features(&top, &[&fa, &fb]).unwrap();
+    assert_eq!(batch.plan_rows(), &[a.len() - 1 - wa, b.len() - 1 - 22]);
+    let (c, v, l) = run(&top, &vars, &batch);
+    assert!((c - (ca + cb) / 2.0).abs() < 1e-5, "ce {c} vs {ca}, {cb}");
+    assert!((v - (va + vb) / 2.0).abs() < 1e-5, "vq {v} vs {va}, {vb}");
+    let close = |x: &[Vec<f32>], y: &[Vec<f32>]| {
+        x.iter()
+            .zip(y)
+            .all(|(p, q)| p.iter().zip(q).all(|(s, t)| (s - t).abs() < 1e-4))
+    };
+    assert!(close(&l[0][..la[0].len()], &la[0]));
+    assert!(close(&l[1][..lb[0].len()], &lb[0]));
+}
+
+#[test]
+fn the_graph_extracts_what_the_backbone_extracts() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    let t = tiny_gguf(&path, 10);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_cfg();
+    let cpu = &Device::Cpu;
+    let full = FrozenTop::from_tensors(model.config(), 0, &t, DType::F32, cpu).unwrap();
+    let tensors = live_weights(&cfg, 5);
+    let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32, cpu).unwrap();
+    let mut scratch = model.scratch(16, 1);
+    // Two examples sharing a 5-token prefix (which writes no memory), of other lengths.
+    let (a, wa) = example();
+    let mut b = a[..5].to_vec();
+    b.extend((0..19u32).map(|i| (i * 13 + 1) % VOCAB as u32));
+    let mut cache = KvCache::new(model.config(), 5);
+    prefill(&model, &mut scratch, &mut cache, &a[..5], &mut ()).unwrap();
+    let prefix = cache.freeze();
+    let fa = graph::extract(&model, &mut scratch, &cfg, Some(&prefix), &a, wa).unwrap();
+    let fb = graph::extract(&model, &mut scratch, &cfg, Some(&prefix), &b, 17).unwrap();
+    let from_cpu = graph::Batch::from_features(&full, &[&fa, &fb]).unwrap();
+    let ex = |tokens: &[u32], plan_start| graph::TokenExample {
+        tokens: tokens.to_vec(),
+        plan_start,
+        from: 5,
+    };
+    let here = full.extract(&cfg, &[ex(&a, wa), ex(&b, 17)]).unwrap();
+    let (c0, v0, l0) = run(&full, &vars, &from_cpu);
+    let (c1, v1, l1) = run(&full, &vars, &here);
+    // The backbone quantizes activations to 8 bits, the graph does not.
+    assert!((c0 - c1).abs() < 0.02 * c0, "ce {c0} vs {c1}");
+    assert!((v0 - v1).abs() < 0.05 * v0, "vq {v0} vs {v1}");
+    let range = l0
+        .iter()
+        .flatten()
+        .flatten()
+        .fold(0f32, |m, x| m.max(x.abs()));
+    for (x, y) in l0.iter().flatten().zip(l1.iter().flatten()) {
+        for (p, q) in x.iter().zip(y) {
+            assert!(
+                (p - q).abs() < 0.05 * range,
+                "logit {p} vs {q} (range {range})"
+            );
+        }
+    }
+    // A top without the blocks below the memory cannot extract.
+    let top = FrozenTop::from_tensors(model.config(), 1, &t, DType::F32, cpu).unwrap();
+    assert!(top.extract(&cfg, &[ex(&a, wa)]).is_err());
+    assert!(full.extract(&cfg, &[ex(&a[..7], 6)]).is_err());
 }

@@ -553,7 +553,7 @@ impl DeviceState {
         for i in 0..c.layers.len() {
             let p = mem.layer(i);
             let h = ms.prompt[i].narrow(0, 0, ms.seen)?;
-            let m = write_memory(&p, &h, c.key_dim)?;
+            let m = write_memory(&p, &h, c.key_dim, None)?;
             // Nearest unit of every chunk: argmin_k ‖c_k‖² − 2 z·c_k.
             let z = m.reshape((s * q, d))?;
             let dist = mem
@@ -898,10 +898,17 @@ mod tests {
         // The codes of R are the training graph's.
         let mut scratch = model.scratch(16, 1);
         let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, start).unwrap();
-        let top =
-            FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32).unwrap();
-        let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32).unwrap();
-        let (losses, _) = graph::forward(&top, &vars, &f, Vq::Constant).unwrap();
+        let top = FrozenTop::from_tensors(
+            model.config(),
+            cfg.layers[0] + 1,
+            &t,
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let vars = MemoryVars::new(cfg.clone(), &tensors, DType::F32, &Device::Cpu).unwrap();
+        let batch = graph::Batch::from_features(&top, &[&f]).unwrap();
+        let (losses, _) = graph::forward(&top, &vars, &batch, Vq::Constant).unwrap();
         let per = cfg.slots * cfg.chunks();
         for (i, wr) in losses.written.iter().enumerate() {
             assert_eq!(wr.codes, codes[i * per..(i + 1) * per], "layer {i}");

@@ -10,15 +10,19 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 
 use super::TrainError;
-use crate::memory::graph::Features;
+use crate::memory::MemoryConfig;
+use crate::memory::graph::{Batch, Features, FrozenTop, TokenExample};
 
 /// Version of the cached file layout; part of the key.
 const CACHE_FORMAT: u32 = 1;
 
-/// The examples a trainer steps through: held in memory, or files of the cache.
+/// The examples a trainer steps through: features held in memory or in files of the
+/// cache, or tokens whose features the device computes for each batch (a GPU runs the
+/// base model over a batch in milliseconds, faster than reading it back).
 pub enum Examples {
     InMemory(Vec<Features>),
     OnDisk(Vec<PathBuf>),
+    Tokens(Vec<TokenExample>),
 }
 
 impl Examples {
@@ -26,7 +30,31 @@ impl Examples {
         match self {
             Examples::InMemory(v) => v.len(),
             Examples::OnDisk(v) => v.len(),
+            Examples::Tokens(v) => v.len(),
         }
+    }
+
+    /// The examples `idx` as one batch on the top's device.
+    pub fn batch(
+        &self,
+        top: &FrozenTop,
+        cfg: &MemoryConfig,
+        idx: &[usize],
+    ) -> Result<Batch, TrainError> {
+        let missing = |i: usize| TrainError::Data(format!("no example {i}"));
+        if let Examples::Tokens(v) = self {
+            let picked = idx
+                .iter()
+                .map(|&i| v.get(i).cloned().ok_or_else(|| missing(i)))
+                .collect::<Result<Vec<_>, _>>()?;
+            return Ok(top.extract(cfg, &picked)?);
+        }
+        let owned = idx
+            .iter()
+            .map(|&i| self.get(i))
+            .collect::<Result<Vec<_>, _>>()?;
+        let refs: Vec<&Features> = owned.iter().map(|c| &**c).collect();
+        Ok(Batch::from_features(top, &refs)?)
     }
 
     pub fn is_empty(&self) -> bool {
@@ -46,6 +74,9 @@ impl Examples {
                     .ok_or_else(|| TrainError::Data(format!("no example {i}")))?;
                 read(path).map(Cow::Owned)
             }
+            Examples::Tokens(_) => Err(TrainError::Data(
+                "token examples have no stored features: use `batch`".into(),
+            )),
         }
     }
 }

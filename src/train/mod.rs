@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::{DType, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::bundle::{self, Base, Manifest, Training};
@@ -22,6 +22,7 @@ use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
 use crate::memory::vq::Ema;
 use crate::memory::weights::{Rng, init, save_tensors};
 use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
+use crate::model::device::Backend;
 use crate::model::gguf::GgufFile;
 use crate::model::kv_cache::{KvCache, Prefix};
 use crate::model::llama::Model;
@@ -84,22 +85,30 @@ pub struct DomainData {
     /// sets). `nesypr score --split NAME` scores one.
     #[serde(default)]
     pub splits: BTreeMap<String, Vec<String>>,
+    /// Problems of `train` (paths relative to it) held out of training to choose settings
+    /// on: `nesypr score --split val` scores them.
+    #[serde(default)]
+    pub val: Vec<String>,
 }
 
 impl DomainData {
     /// The folder, the problem list (empty: the whole folder) and the metric tag of the
     /// split `name`: `train` (the whole train folder, also problems a config held out),
-    /// `test` or one of `splits`.
+    /// `val` (the held-out train problems), `test` or one of `splits`.
     pub fn split(&self, name: &str) -> Result<(&str, &[String], String), TrainError> {
         let tag = |f: &str| f.rsplit('/').next().unwrap_or(f).to_string();
         match name {
             "train" => Ok((&self.train, &[], tag(&self.train))),
+            "val" if !self.val.is_empty() => {
+                Ok((&self.train, &self.val, format!("{}_val", tag(&self.train))))
+            }
             "test" => Ok((&self.test, &[], tag(&self.test))),
             _ => match self.splits.get(name) {
                 Some(list) => Ok((&self.test, list, format!("{}_{name}", self.domain_tag()))),
                 None => Err(TrainError::Data(format!(
-                    "{}: no split `{name}`; splits: train, test{}",
+                    "{}: no split `{name}`; splits: train, test{}{}",
                     self.domain,
+                    if self.val.is_empty() { "" } else { ", val" },
                     self.splits
                         .keys()
                         .map(|k| format!(", {k}"))
@@ -132,9 +141,16 @@ pub struct Settings {
     /// Random views (renamed objects, shuffled facts) per problem besides the original.
     pub augment: usize,
     pub threads: usize,
+    /// Examples per optimization step (their losses averaged).
+    #[serde(default = "one")]
+    pub batch: usize,
     pub checkpoint_every: usize,
     /// The teacher's state limit per problem.
     pub max_states: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// A training config: `models/NAME.toml`.
@@ -309,31 +325,44 @@ pub struct Report {
     pub out: PathBuf,
 }
 
-/// Builds the training examples of every domain: labelled, viewed, tokenized, and their
-/// base-model features, computed or found in the cache folder `cache`. Returns the
-/// examples and the data record.
+/// Builds the training examples of every domain: labelled, viewed, tokenized, and, with
+/// `cache`, their base-model features, computed or found in that folder (without, the
+/// device computes them at each step: `Examples::Tokens`). Returns the training
+/// examples, the held-out validation problems' examples (their original views) and the
+/// data record.
 fn build_data(
     cfg: &TrainConfig,
     mem: &MemoryConfig,
     model: &Model,
     tok: &Tokenizer,
     base_sha: &str,
-    cache: &Path,
-) -> Result<(Examples, Training), TrainError> {
+    cache: Option<&Path>,
+) -> Result<(Examples, Examples, Training), TrainError> {
     let data = |e: &dyn std::fmt::Display| TrainError::Data(e.to_string());
     let mut record = Training::default();
-    let (mut examples, mut files) = (Vec::new(), Vec::new());
+    let mut examples = Vec::new();
+    let (mut files, mut live) = ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()]);
     for dd in &cfg.domains {
         let pd = prepare_domain(model, tok, &dd.domain)?;
         let mut used = Vec::new();
         for file in problem_files(&dd.train, &dd.problems)? {
+            let name = problem_name(&dd.train, &file);
+            let held = dd.val.contains(&name);
             let p = Problem::from_file(&file, &pd.domain).map_err(|e| data(&e))?;
             let task = GroundTask::new(&pd.domain, &p).map_err(|e| data(&e))?;
-            let name = problem_name(&dd.train, &file);
             let Some(label) = label::label(&task, cfg.train.max_states) else {
-                record.unsolved.push(format!("{}/{name}", dd.train));
+                if !held {
+                    record.unsolved.push(format!("{}/{name}", dd.train));
+                }
                 continue;
             };
+            if held {
+                let t = prompt::task_part(&pd.domain, &p, &View::default());
+                let pl = prompt::plan_part(&task, &label.ops, &View::default());
+                let (tokens, at) = example_tokens(tok, &pd, &t, Some(&pl))?;
+                examples.push((tokens, at, 1));
+                continue;
+            }
             record.optimal_labels += label.optimal as usize;
             let plan = label.ops;
             let mut views = vec![View::default()];
@@ -346,20 +375,37 @@ fn build_data(
             for v in views {
                 let t = prompt::task_part(&pd.domain, &p, &v);
                 let pl = prompt::plan_part(&task, &plan, &v);
-                examples.push(example_tokens(tok, &pd, &t, Some(&pl))?);
+                let (tokens, at) = example_tokens(tok, &pd, &t, Some(&pl))?;
+                examples.push((tokens, at, 0));
             }
             used.push(name);
         }
         record.problems.insert(dd.domain.clone(), used);
+        let from = pd.prefix_tokens.len();
+        let Some(cache) = cache else {
+            for (tokens, plan_start, set) in examples.drain(..) {
+                if set == 0 {
+                    record.examples += 1;
+                    record.tokens += tokens.len();
+                }
+                live[set].push(graph::TokenExample {
+                    tokens,
+                    plan_start,
+                    from,
+                });
+            }
+            continue;
+        };
         let bar = progress(
             examples.len() as u64,
             &format!("features {}", pd.domain.name),
         );
         let mut scratch = model.scratch(64, 1);
-        let from = pd.prefix_tokens.len();
-        for (tokens, plan_start) in examples.drain(..) {
-            record.examples += 1;
-            record.tokens += tokens.len();
+        for (tokens, plan_start, set) in examples.drain(..) {
+            if set == 0 {
+                record.examples += 1;
+                record.tokens += tokens.len();
+            }
             let path = features::path(cache, base_sha, &mem.layers, from, &tokens, plan_start);
             if !path.exists() {
                 let f = graph::extract(
@@ -373,11 +419,16 @@ fn build_data(
                 features::write(&path, &f)?;
             }
             bar.inc(1);
-            files.push(path);
+            files[set].push(path);
         }
         bar.finish();
     }
-    Ok((Examples::OnDisk(files), record))
+    if cache.is_none() {
+        let [train, val] = live;
+        return Ok((Examples::Tokens(train), Examples::Tokens(val), record));
+    }
+    let [train, val] = files;
+    Ok((Examples::OnDisk(train), Examples::OnDisk(val), record))
 }
 
 /// The generator of one problem's augmentation views: seeded by the training seed and a
@@ -401,10 +452,36 @@ fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
     bar
 }
 
-/// Trains the bundle of `config_path` into `out` (default `models/NAME/`), resuming from
-/// `out/checkpoint/` when `resume`.
-pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Report, TrainError> {
+/// How `nesypr train` runs (not part of the recorded config).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Bundle folder (default `models/NAME/` beside the config).
+    pub out: Option<PathBuf>,
+    /// Continue from `out/checkpoint/`.
+    pub resume: bool,
+    /// On `Backend::Cuda` the whole graph runs on that GPU, which also computes every
+    /// batch's features (no feature cache); on the CPU the backbone computes each
+    /// example's features once into the cache beside the config.
+    pub backend: Backend,
+    /// Stop the optimization after this many seconds (a lent machine's limit); the
+    /// manifest records the steps done.
+    pub time_limit_s: Option<f64>,
+}
+
+/// Trains the bundle of `config_path`.
+pub fn train(config_path: &Path, opts: &RunOptions) -> Result<Report, TrainError> {
+    let (out, resume, backend) = (opts.out.as_deref(), opts.resume, opts.backend);
     let start = Instant::now();
+    let dev = match backend {
+        Backend::Cpu => Device::Cpu,
+        b => {
+            // TF32 products: the frozen weights are f32 (the features' precision matters
+            // more than the products' last bits; bf16/f16 weights would overflow the
+            // residual stream's squares in the norms).
+            candle_core::cuda::set_gemm_reduced_precision_f32(true);
+            b.device().map_err(|e| TrainError::Data(e.to_string()))?
+        }
+    };
     let (cfg, text) = TrainConfig::read(config_path)?;
     let out = out.map_or_else(|| config_path.with_file_name(&cfg.name), Path::to_path_buf);
     let gguf_path = bundle::base_path(&cfg.base);
@@ -425,7 +502,8 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
     let t0 = Instant::now();
     let base_sha = bundle::sha256_file(&gguf_path)?;
     let cache = config_path.with_file_name(FEATURE_CACHE);
-    let (feats, mut record) = build_data(&cfg, &mem, &model, &tok, &base_sha, &cache)?;
+    let cache = dev.is_cpu().then_some(cache.as_path());
+    let (feats, val, mut record) = build_data(&cfg, &mem, &model, &tok, &base_sha, cache)?;
     record.features_s = t0.elapsed().as_secs_f64();
     eprintln!(
         "{} examples' features in {:.0} s",
@@ -437,19 +515,28 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
             "no training example (no train problem solved)".into(),
         ));
     }
-    let top = FrozenTop::load(&gguf_path, &mc, mem.layers[0] + 1, DType::F32)?;
+    // The device extracts features itself: it needs the blocks below the memory too.
+    let first = if dev.is_cpu() { mem.layers[0] + 1 } else { 0 };
+    let top = FrozenTop::load(&gguf_path, &mc, first, DType::F32, &dev)?;
 
     let ckpt = out.join("checkpoint");
     let mut tr = if resume && ckpt.join("state.toml").exists() {
-        Trainer::load(&ckpt, &mem, s)?
+        Trainer::load(&ckpt, &mem, s, &dev)?
     } else {
-        Trainer::new(&mem, s)?
+        Trainer::new(&mem, s, &dev)?
     };
     let t1 = Instant::now();
     let bar = progress(s.steps as u64, "train");
     bar.set_position(tr.step as u64);
     let (mut run_ce, mut run_vq) = (f64::NAN, f64::NAN);
     while tr.step < s.steps {
+        if opts
+            .time_limit_s
+            .is_some_and(|l| t1.elapsed().as_secs_f64() > l)
+        {
+            eprintln!("time limit: stopped after {} of {} steps", tr.step, s.steps);
+            break;
+        }
         let (ce, vq) = tr.step(&top, &feats, s)?;
         run_ce = if run_ce.is_nan() {
             ce
@@ -464,7 +551,6 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
         bar.set_position(tr.step as u64);
         bar.set_message(format!("ce {run_ce:.4} vq {run_vq:.4}"));
         if tr.step % s.checkpoint_every.max(1) == 0 || tr.step == s.steps {
-            tr.save(&ckpt)?;
             if bar.is_hidden() {
                 eprintln!(
                     "step {} of {}: running ce {run_ce:.4}, vq {run_vq:.4} ({:.0} s)",
@@ -473,11 +559,20 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
                     t1.elapsed().as_secs_f64()
                 );
             }
+            tr.save(&ckpt)?;
         }
     }
     bar.finish();
     record.steps_s = t1.elapsed().as_secs_f64();
     let (ce, vq, usage) = tr.evaluate(&top, &feats, s)?;
+    if !val.is_empty() {
+        let (vce, vvq, _) = tr.evaluate(&top, &val, s)?;
+        eprintln!(
+            "validation ({} problems): ce {vce:.4}, vq {vvq:.4}",
+            val.len()
+        );
+        record.val_ce = Some(vce);
+    }
     let total: usize = usage.iter().sum();
     let entropy: f64 = usage
         .iter()
@@ -493,10 +588,13 @@ pub fn train(config_path: &Path, out: Option<&Path>, resume: bool) -> Result<Rep
     record.units_used = usage.iter().filter(|&&c| c > 0).count();
     record.unit_perplexity = entropy.exp();
     record.config = text;
-    record.steps = s.steps;
+    record.steps = tr.step;
     record.seed = s.seed;
     record.wall_s = start.elapsed().as_secs_f64();
-    record.machine = machine();
+    record.machine = match backend {
+        Backend::Cpu => machine(),
+        b => format!("{}; graph on {b:?}", machine()),
+    };
     let weights = MemoryWeights::from_tensors(mem.clone(), &vars.tensors()?)?;
     let manifest = Manifest {
         format: bundle::BUNDLE_FORMAT,
@@ -532,8 +630,8 @@ pub struct Trainer {
 impl Trainer {
     /// Seeded initial parameters; every unit of the book starts dead, so the first step
     /// seeds the book from real chunks of M.
-    pub fn new(mem: &MemoryConfig, s: &Settings) -> Result<Self, TrainError> {
-        let vars = MemoryVars::new(mem.clone(), &init(mem, s.seed), DType::F32)?;
+    pub fn new(mem: &MemoryConfig, s: &Settings, dev: &Device) -> Result<Self, TrainError> {
+        let vars = MemoryVars::new(mem.clone(), &init(mem, s.seed), DType::F32, dev)?;
         let mut ema = Ema::new(&vars.book, mem.unit_dim, s.ema_decay, s.dead_below);
         ema.counts.fill(0.0);
         let adam = AdamW::new(&vars.vars)?;
@@ -547,23 +645,29 @@ impl Trainer {
         })
     }
 
-    /// One step on the next example of a shuffled epoch; returns its CE and VQ loss.
+    /// One step on the next `s.batch` examples of shuffled epochs; returns the batch's
+    /// CE and VQ loss.
     pub fn step(
         &mut self,
         top: &FrozenTop,
         feats: &Examples,
         s: &Settings,
     ) -> Result<(f64, f64), TrainError> {
-        if self.order.is_empty() {
-            self.order = (0..feats.len()).collect();
-            for i in (1..self.order.len()).rev() {
-                self.order.swap(i, self.rng.below(i + 1));
+        let mut picked = Vec::with_capacity(s.batch.max(1));
+        while picked.len() < s.batch.max(1) {
+            if self.order.is_empty() {
+                self.order = (0..feats.len()).collect();
+                for i in (1..self.order.len()).rev() {
+                    self.order.swap(i, self.rng.below(i + 1));
+                }
             }
+            let Some(i) = self.order.pop() else {
+                return Err(TrainError::Data("no training example".into()));
+            };
+            picked.push(i);
         }
-        let Some(i) = self.order.pop() else {
-            return Err(TrainError::Data("no training example".into()));
-        };
-        let (losses, _) = graph::forward(top, &self.vars, &*feats.get(i)?, Vq::StraightThrough)?;
+        let batch = feats.batch(top, &self.vars.cfg, &picked)?;
+        let (losses, _) = graph::forward(top, &self.vars, &batch, Vq::StraightThrough)?;
         // The codebook term ‖sg(M) − R‖² has no gradient (C follows the EMA).
         let total = (&losses.ce + (&losses.vq * (s.lambda * s.beta))?)?;
         let grads = total.backward()?;
@@ -596,10 +700,13 @@ impl Trainer {
     ) -> Result<(f64, f64, Vec<usize>), TrainError> {
         let (mut ce, mut vq) = (0.0, 0.0);
         let mut usage = vec![0usize; self.vars.cfg.units];
-        for i in 0..feats.len() {
-            let (l, _) = graph::forward(top, &self.vars, &*feats.get(i)?, Vq::StraightThrough)?;
-            ce += l.ce.to_scalar::<f32>()? as f64;
-            vq += l.vq.to_scalar::<f32>()? as f64 * (1.0 + s.beta);
+        let all: Vec<usize> = (0..feats.len()).collect();
+        for idx in all.chunks(s.batch.max(1)) {
+            let batch = feats.batch(top, &self.vars.cfg, idx)?;
+            let (l, _) = graph::forward(top, &self.vars, &batch, Vq::StraightThrough)?;
+            let k = idx.len() as f64;
+            ce += l.ce.to_scalar::<f32>()? as f64 * k;
+            vq += l.vq.to_scalar::<f32>()? as f64 * (1.0 + s.beta) * k;
             for w in &l.written {
                 for &c in &w.codes {
                     usage[c as usize] += 1;
@@ -647,7 +754,12 @@ impl Trainer {
     }
 
     /// Reads a checkpoint written by [`Trainer::save`].
-    pub fn load(dir: &Path, mem: &MemoryConfig, s: &Settings) -> Result<Self, TrainError> {
+    pub fn load(
+        dir: &Path,
+        mem: &MemoryConfig,
+        s: &Settings,
+        dev: &Device,
+    ) -> Result<Self, TrainError> {
         let stp = dir.join("state.toml");
         let text = std::fs::read_to_string(&stp).map_err(|source| TrainError::Io {
             path: stp.clone(),
@@ -671,11 +783,11 @@ impl Trainer {
             let t = get(&name)?;
             tensors.push((name, shape, t.flatten_all()?.to_vec1::<f32>()?));
         }
-        let vars = MemoryVars::new(mem.clone(), &tensors, DType::F32)?;
+        let vars = MemoryVars::new(mem.clone(), &tensors, DType::F32, dev)?;
         let mut adam = AdamW::new(&vars.vars)?;
         for (i, (name, _)) in vars.vars.iter().enumerate() {
-            adam.m[i] = get(&format!("adam_m.{name}"))?;
-            adam.v[i] = get(&format!("adam_v.{name}"))?;
+            adam.m[i] = get(&format!("adam_m.{name}"))?.to_device(dev)?;
+            adam.v[i] = get(&format!("adam_v.{name}"))?.to_device(dev)?;
         }
         adam.t = state.step;
         let mut ema = Ema::new(&vars.book, mem.unit_dim, s.ema_decay, s.dead_below);
@@ -724,6 +836,7 @@ mod tests {
             dead_below: 0.01,
             augment: 0,
             threads: 1,
+            batch: 1,
             checkpoint_every: 100,
             max_states: 1000,
         }
@@ -747,10 +860,11 @@ mod tests {
             })
             .collect();
         let feats = Examples::InMemory(feats);
-        let top =
-            FrozenTop::from_tensors(model.config(), mem.layers[0] + 1, &t, DType::F32).unwrap();
+        let cpu = &Device::Cpu;
+        let top = FrozenTop::from_tensors(model.config(), mem.layers[0] + 1, &t, DType::F32, cpu)
+            .unwrap();
         let s = settings();
-        let mut tr = Trainer::new(&mem, &s).unwrap();
+        let mut tr = Trainer::new(&mem, &s, cpu).unwrap();
         let (before, ..) = tr.evaluate(&top, &feats, &s).unwrap();
         while tr.step < s.steps {
             tr.step(&top, &feats, &s).unwrap();
@@ -762,10 +876,48 @@ mod tests {
         // A checkpoint resumes to the same state: the next steps agree exactly.
         let ck = dir.path().join("ck");
         tr.save(&ck).unwrap();
-        let mut back = Trainer::load(&ck, &mem, &s).unwrap();
+        let mut back = Trainer::load(&ck, &mem, &s, cpu).unwrap();
         let a = tr.step(&top, &feats, &s).unwrap();
         let b = back.step(&top, &feats, &s).unwrap();
         assert_eq!(a, b);
         assert_eq!(tr.vars.book, back.vars.book);
+    }
+    #[test]
+    fn tiny_training_on_token_batches() {
+        // The GPU path on candle's CPU device: features computed by the top for each
+        // batch of three token examples.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        let t = tiny_gguf(&path, 4);
+        let g = GgufFile::open(&path).unwrap();
+        let model = Model::load(&g, 1).unwrap();
+        let mem = tiny_cfg();
+        let mut rng = Rng::new(9);
+        let examples: Vec<graph::TokenExample> = (0..6)
+            .map(|i| {
+                let n = 20 + i;
+                let tokens: Vec<u32> = (0..n).map(|_| rng.below(VOCAB) as u32).collect();
+                graph::TokenExample {
+                    tokens,
+                    plan_start: 12 + i % 3,
+                    from: 2,
+                }
+            })
+            .collect();
+        let feats = Examples::Tokens(examples);
+        let cpu = &Device::Cpu;
+        let top = FrozenTop::from_tensors(model.config(), 0, &t, DType::F32, cpu).unwrap();
+        let s = Settings {
+            batch: 3,
+            steps: 120,
+            ..settings()
+        };
+        let mut tr = Trainer::new(&mem, &s, cpu).unwrap();
+        let (before, ..) = tr.evaluate(&top, &feats, &s).unwrap();
+        while tr.step < s.steps {
+            tr.step(&top, &feats, &s).unwrap();
+        }
+        let (after, ..) = tr.evaluate(&top, &feats, &s).unwrap();
+        assert!(after < before / 3.0, "cross-entropy {before} → {after}");
     }
 }

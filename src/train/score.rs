@@ -7,6 +7,7 @@
 use std::path::Path;
 
 use crate::bundle::Manifest;
+use crate::decode::Mode;
 use crate::pddl::{Domain, GroundTask, Problem};
 use crate::planner::{self, Status};
 use crate::runtime::{PlanOutcome, Runtime, RuntimeOptions, check_plan};
@@ -152,7 +153,13 @@ pub fn score_bundle(
     let manifest = Manifest::read(dir)?;
     let cfg: TrainConfig = toml::from_str(&manifest.training.config)
         .map_err(|e| TrainError::Data(format!("{}: the training config: {e}", dir.display())))?;
-    let suffix = if opts.without_memory { ".base" } else { "" };
+    let mut suffix = if opts.without_memory { ".base" } else { "" }.to_string();
+    // Figures under a decoding constraint are recorded under its name.
+    match opts.constrain {
+        Mode::None => {}
+        Mode::Grammar => suffix.push_str(".grammar"),
+        Mode::Applicable => suffix.push_str(".applicable"),
+    }
     let mut rt = Runtime::open(dir, opts)?;
     let mut rows = Vec::new();
     for d in &cfg.domains {
@@ -170,7 +177,8 @@ pub fn score_bundle(
         rows.push(SplitRow { tag, score });
     }
     if record {
-        let mut m = manifest;
+        // Read again: another scoring run of the same bundle may have recorded meanwhile.
+        let mut m = Manifest::read(dir)?;
         for r in &rows {
             let (t, s) = (&r.tag, &r.score);
             m.metrics.insert(format!("{t}{suffix}.csr"), s.csr());
