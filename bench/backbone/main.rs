@@ -8,7 +8,8 @@
 //! shape) and prints one JSON line per R.
 //!
 //! Usage: cargo bench --bench backbone -- [--model GGUF] [--prompt-file F] [--threads N]
-//!        [--tokens N] [--repeat N] [--step-rows R,R,...] [--kernels Avx2|Avx512Vnni|Scalar]
+//!        [--tokens N] [--repeat N] [--step-rows R,R,...]
+//!        [--kernels Avx2|Avx512Vnni|Avx512Vnni-rows|Scalar] (`-rows`: without the tiled path)
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -139,10 +140,18 @@ fn main() -> Result<()> {
     let tokenizer = Tokenizer::from_gguf(&gguf)?;
     let kernels = match &a.kernels {
         None => Kernels::detect(),
-        Some(name) => Kernels::available()
-            .into_iter()
-            .find(|k| format!("{:?}", k.isa()) == *name)
-            .with_context(|| format!("kernels {name} do not run on this CPU"))?,
+        Some(name) => {
+            // `NAME-rows`: the kernel set without its tiled path (prefill on row kernels).
+            let (isa, rows_only) = match name.strip_suffix("-rows") {
+                Some(isa) => (isa, true),
+                None => (name.as_str(), false),
+            };
+            let k = Kernels::available()
+                .into_iter()
+                .find(|k| format!("{:?}", k.isa()) == isa)
+                .with_context(|| format!("kernels {isa} do not run on this CPU"))?;
+            if rows_only { k.without_tiles() } else { k }
+        }
     };
     let model = Model::load_with(&gguf, a.threads, kernels)?;
     let ids = tokenizer.encode(&text)?;

@@ -67,7 +67,11 @@ pub struct PlanRow {
     pub problem: String,
     pub rule: String,
     pub ground_s: f64,
+    /// The task prompt through the model and the memory write (`memory_s`) together.
     pub prefill_s: f64,
+    /// The memory write alone (runs recorded before it was split out lack it).
+    #[serde(default)]
+    pub memory_s: f64,
     pub reconstruct_s: f64,
     pub decode_s: f64,
     pub total_s: f64,
@@ -365,7 +369,8 @@ fn main() -> Result<()> {
                     problem: name,
                     rule: rule_name(rule).into(),
                     ground_s: l.ground.as_secs_f64(),
-                    prefill_s: l.prefill.as_secs_f64(),
+                    prefill_s: (l.prefill + l.memory).as_secs_f64(),
+                    memory_s: l.memory.as_secs_f64(),
                     reconstruct_s: l.reconstruct.as_secs_f64(),
                     decode_s: l.decode.as_secs_f64(),
                     total_s: l.total().as_secs_f64(),
@@ -380,11 +385,12 @@ fn main() -> Result<()> {
                     same_first_token: cmp.map(|c| c.3),
                 };
                 eprintln!(
-                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1}, banks {:.2}, decode {:.1}) {} in / {} out, {} branch(es){}{}",
+                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1} of which memory {:.1}, banks {:.2}, decode {:.1}) {} in / {} out, {} branch(es){}{}",
                     row.problem,
                     row.rule,
                     row.total_s * 1e3,
                     row.prefill_s * 1e3,
+                    row.memory_s * 1e3,
                     row.reconstruct_s * 1e3,
                     row.decode_s * 1e3,
                     row.in_tokens,

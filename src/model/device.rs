@@ -516,8 +516,17 @@ impl DeviceState {
     /// Reads the prompt: the rows at positions `len..len + prompt.len() − 1` write memory,
     /// and the last token (the plan marker) is left for [`DeviceState::start`]. With a
     /// memory module, M and the composed R are then written; [`DeviceState::procedure`]
-    /// gives R's codes for the banks.
+    /// gives R's codes for the banks. The same as [`DeviceState::read_prompt`] then
+    /// [`DeviceState::write_memory`].
     pub fn prompt(&mut self, model: &DeviceModel, prompt: &[u32]) -> Result<(), DeviceError> {
+        self.read_prompt(model, prompt)?;
+        self.write_memory(model)
+    }
+
+    /// The first half of [`DeviceState::prompt`]: the prompt's rows through the model
+    /// (stashing the memory-writing rows), waited for on the device, so that a caller
+    /// can time the memory write apart.
+    pub fn read_prompt(&mut self, model: &DeviceModel, prompt: &[u32]) -> Result<(), DeviceError> {
         let Some((_, body)) = prompt.split_last() else {
             return Err(DeviceError::Use("empty prompt".into()));
         };
@@ -539,12 +548,14 @@ impl DeviceState {
         if !body.is_empty() {
             self.forward(model, body, false)?;
         }
-        self.compose(model)
+        model.device.synchronize()?;
+        Ok(())
     }
 
-    /// Writes M from the stashed prompt rows, quantizes it into R and gives every
-    /// sequence the composed R.
-    fn compose(&mut self, model: &DeviceModel) -> Result<(), DeviceError> {
+    /// The second half of [`DeviceState::prompt`]: writes M from the stashed prompt rows,
+    /// quantizes it into R and gives every sequence the composed R (nothing without a
+    /// memory module).
+    pub fn write_memory(&mut self, model: &DeviceModel) -> Result<(), DeviceError> {
         let (Some(ms), Some(mem)) = (&mut self.memory, &model.memory) else {
             return Ok(());
         };

@@ -559,7 +559,7 @@ impl Model {
                 [&mut s.gate, &mut s.up],
             );
             for (g, u) in s.gate[..n * c.ffn].iter_mut().zip(&s.up) {
-                *g = *g / (1.0 + (-*g).exp()) * u;
+                *g = *g / (1.0 + exp(-*g)) * u;
             }
             quant::quantize_act(&s.gate[..n * c.ffn], &mut s.act[..n * c.ffn / BLOCK]);
             self.matmul(&layer.w_down, n, &s.act, &mut s.xb);
@@ -584,32 +584,76 @@ impl Model {
         self.matmul(&self.output, m, &s.act, &mut s.logits);
     }
 
-    /// Causal grouped-query attention of every row over its cache, one task per (row,
-    /// head), with a softmax that is online across chunks of positions (no score buffer
-    /// beyond a chunk).
+    /// Causal grouped-query attention of every row over its cache, with a softmax that is
+    /// online across chunks of positions (no score buffer beyond a chunk). A few rows (a
+    /// decode step) run one task per (row, head); more rows (a prefill chunk) one task per
+    /// group of consecutive rows, whose query heads that read the same KV head take each
+    /// chunk of keys and values together (read from memory once, then from L1). Each
+    /// query's arithmetic is the same either way.
     fn attention(&self, layer: usize, s: &mut Scratch, caches: &[&mut KvCache]) {
         let c = &self.cfg;
         let (hd, qd, heads) = (c.head_dim, c.q_dim(), c.heads);
         let group = c.heads / c.kv_heads;
-        let kvd = c.kv_dim();
-        let scale = 1.0 / (hd as f32).sqrt();
+        let kv = |seq: usize, len: usize, kv_head: usize| Kv {
+            seg: caches[seq].segments(layer, len),
+            at: kv_head * hd,
+            kv_dim: c.kv_dim(),
+            scale: 1.0 / (hd as f32).sqrt(),
+        };
         let (rows, q) = (&s.rows, &s.q);
         let n = rows.len();
         let isa = self.kernels.isa();
+        if n <= quant::MAX_ROWS {
+            s.att[..n * qd]
+                .par_chunks_mut(hd)
+                .enumerate()
+                .for_each(|(i, out)| {
+                    let (r, h) = (i / heads, i % heads);
+                    let info = rows[r];
+                    let query = Query {
+                        q: &q[r * qd + h * hd..r * qd + (h + 1) * hd],
+                        n: info.pos + 1,
+                    };
+                    attend::<1>(isa, &kv(info.seq, info.pos + 1, h / group), &[query], out);
+                });
+            return;
+        }
+        let per_task = (MAX_QUERIES / group).max(1);
         s.att[..n * qd]
-            .par_chunks_mut(hd)
+            .par_chunks_mut(per_task * qd)
             .enumerate()
-            .for_each(|(i, out)| {
-                let (r, h) = (i / heads, i % heads);
-                let info = rows[r];
-                let head = Head {
-                    q: &q[r * qd + h * hd..r * qd + (h + 1) * hd],
-                    kv: caches[info.seq].segments(layer, info.pos + 1),
-                    at: (h / group) * hd,
-                    kv_dim: kvd,
-                    scale,
-                };
-                attend(isa, &head, out);
+            .for_each(|(t, out)| {
+                let r0 = t * per_task;
+                let mine = &rows[r0..r0 + out.len() / qd];
+                // Runs of rows of one sequence (a prefill chunk is one run).
+                let mut a = 0;
+                while a < mine.len() {
+                    let seq = mine[a].seq;
+                    let b = a + mine[a..].iter().take_while(|r| r.seq == seq).count();
+                    let len = mine[a..b].iter().map(|r| r.pos + 1).max().unwrap_or(0);
+                    for g in 0..c.kv_heads {
+                        let mut queries = [Query { q: &[], n: 0 }; MAX_QUERIES];
+                        let mut at = [0usize; MAX_QUERIES];
+                        let mut count = 0;
+                        for (i, info) in mine.iter().enumerate().take(b).skip(a) {
+                            for h in g * group..(g + 1) * group {
+                                if count == MAX_QUERIES {
+                                    attend_into(isa, &kv(seq, len, g), &queries, &at, out);
+                                    count = 0;
+                                }
+                                let r = r0 + i;
+                                queries[count] = Query {
+                                    q: &q[r * qd + h * hd..r * qd + (h + 1) * hd],
+                                    n: info.pos + 1,
+                                };
+                                at[count] = i * qd + h * hd;
+                                count += 1;
+                            }
+                        }
+                        attend_into(isa, &kv(seq, len, g), &queries[..count], &at, out);
+                    }
+                    a = b;
+                }
             });
     }
 }
@@ -618,57 +662,110 @@ impl Model {
 /// (and the accumulator's rescale) changes once per chunk, not per position.
 const SCORE_CHUNK: usize = 32;
 
-/// One query head against the keys and values of a cache (prefix and own segment).
-struct Head<'a> {
-    q: &'a [f32],
-    kv: [(&'a [f32], &'a [f32]); 2],
-    /// Offset of the head's KV head in a cache row.
+/// Query heads one attention pass takes at once (several rows × the heads of a KV head).
+const MAX_QUERIES: usize = 16;
+
+/// One KV head of a cache: its keys and values (prefix and own segment).
+struct Kv<'a> {
+    seg: [(&'a [f32], &'a [f32]); 2],
+    /// Offset of the KV head in a cache row.
     at: usize,
     kv_dim: usize,
     scale: f32,
 }
 
-/// [`attend_head`], compiled a second time with AVX2 and FMA where the CPU has them, and
-/// specialized for 64-dimensional heads (SmolLM2, Qwen2.5, Llama-3.2), whose accumulator
-/// then stays in registers.
-fn attend(isa: Isa, head: &Head, out: &mut [f32]) {
-    let d64 = head.q.len() == 64;
-    #[cfg(target_arch = "x86_64")]
-    if isa != Isa::Scalar {
-        // SAFETY: non-scalar kernels on x86-64 are chosen only where AVX2 and FMA run.
-        unsafe {
-            if d64 {
-                attend_avx2::<64>(head, out)
-            } else {
-                attend_avx2::<0>(head, out)
-            }
-        };
+/// A query head that attends to the first `n` positions of a [`Kv`].
+#[derive(Clone, Copy)]
+struct Query<'a> {
+    q: &'a [f32],
+    n: usize,
+}
+
+/// [`attend`] of `queries`, query `i`'s result written to `out[at[i]..at[i] + hd]`.
+fn attend_into(isa: Isa, kv: &Kv, queries: &[Query], at: &[usize], out: &mut [f32]) {
+    if queries.is_empty() {
         return;
+    }
+    let hd = queries[0].q.len();
+    let mut res = [0f32; MAX_QUERIES * MAX_HEAD_DIM];
+    attend::<MAX_QUERIES>(isa, kv, queries, &mut res[..queries.len() * hd]);
+    for (i, r) in res.chunks_exact(hd).take(queries.len()).enumerate() {
+        out[at[i]..at[i] + hd].copy_from_slice(r);
+    }
+}
+
+/// [`attend_heads`], compiled again with AVX-512 or AVX2 and FMA where the CPU has them,
+/// and specialized for 64-dimensional heads (SmolLM2, Qwen2.5, Llama-3.2), whose
+/// accumulators then have a fixed size. Every build gives the same bits (no reordering of
+/// float operations is allowed to the compiler).
+fn attend<const NQ: usize>(isa: Isa, kv: &Kv, queries: &[Query], out: &mut [f32]) {
+    let d64 = queries.first().is_some_and(|q| q.q.len() == 64);
+    #[cfg(target_arch = "x86_64")]
+    match isa {
+        // SAFETY: these kernels are chosen only where AVX-512 F (and AVX2, FMA) run.
+        Isa::Avx512Vnni => unsafe {
+            return if d64 {
+                attend_avx512::<64, NQ>(kv, queries, out)
+            } else {
+                attend_avx512::<0, NQ>(kv, queries, out)
+            };
+        },
+        // SAFETY: non-scalar kernels on x86-64 are chosen only where AVX2 and FMA run.
+        Isa::Avx2 => unsafe {
+            return if d64 {
+                attend_avx2::<64, NQ>(kv, queries, out)
+            } else {
+                attend_avx2::<0, NQ>(kv, queries, out)
+            };
+        },
+        _ => {}
     }
     let _ = isa;
     if d64 {
-        attend_head::<64>(head, out)
+        attend_heads::<64, NQ>(kv, queries, out)
     } else {
-        attend_head::<0>(head, out)
+        attend_heads::<0, NQ>(kv, queries, out)
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn attend_avx2<const HD: usize>(head: &Head, out: &mut [f32]) {
-    attend_head::<HD>(head, out);
+unsafe fn attend_avx2<const HD: usize, const NQ: usize>(
+    kv: &Kv,
+    queries: &[Query],
+    out: &mut [f32],
+) {
+    attend_heads::<HD, NQ>(kv, queries, out);
 }
 
-/// softmax(q·K / √hd) · V over positions `0..n`, in chunks of [`SCORE_CHUNK`] absolute
-/// positions, so that the result does not depend on where the prefix ends. `HD` is the
-/// head dimension when known at compile time, 0 otherwise.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn attend_avx512<const HD: usize, const NQ: usize>(
+    kv: &Kv,
+    queries: &[Query],
+    out: &mut [f32],
+) {
+    attend_heads::<HD, NQ>(kv, queries, out);
+}
+
+/// softmax(q·K / √hd) · V of each query (at most `NQ`) over its positions
+/// `0..n`, in chunks of [`SCORE_CHUNK`] absolute positions, so that the result does not
+/// depend on where the prefix ends; query `i`'s result goes to `out[i·hd..(i + 1)·hd]`.
+/// A chunk's keys and values are read from memory once for all the queries (then from L1);
+/// each query's arithmetic is that of the query alone. `HD` is the head dimension when known at compile time, 0 otherwise.
 #[inline(always)]
-fn attend_head<const HD: usize>(head: &Head, out: &mut [f32]) {
-    let hd = if HD == 0 { head.q.len() } else { HD };
-    let (kvd, g) = (head.kv_dim, head.at);
-    let [(pk, pv), (ok, ov)] = head.kv;
+fn attend_heads<const HD: usize, const NQ: usize>(kv: &Kv, queries: &[Query], out: &mut [f32]) {
+    let nq = queries.len();
+    assert!(nq <= NQ);
+    let Some(first) = queries.first() else {
+        return;
+    };
+    let hd = if HD == 0 { first.q.len() } else { HD };
+    let (kvd, g) = (kv.kv_dim, kv.at);
+    let [(pk, pv), (ok, ov)] = kv.seg;
     let plen = pk.len() / kvd;
-    let n = plen + ok.len() / kvd;
+    let n = queries.iter().map(|q| q.n).max().unwrap_or(0);
+    assert!(n <= plen + ok.len() / kvd);
     let row = |p: usize| {
         let (k, v, o) = if p < plen {
             (pk, pv, p * kvd)
@@ -677,33 +774,88 @@ fn attend_head<const HD: usize>(head: &Head, out: &mut [f32]) {
         };
         (&k[o + g..o + g + hd], &v[o + g..o + g + hd])
     };
-    let mut acc = [0f32; MAX_HEAD_DIM];
-    let acc = &mut acc[..hd];
-    let mut scores = [0f32; SCORE_CHUNK];
-    let (mut max, mut sum) = (f32::NEG_INFINITY, 0f32);
+    let mut st = [Online {
+        acc: [0.0; MAX_HEAD_DIM],
+        scores: [0.0; SCORE_CHUNK],
+        max: f32::NEG_INFINITY,
+        sum: 0.0,
+    }; NQ];
+    let st = &mut st[..nq];
     for c0 in (0..n).step_by(SCORE_CHUNK) {
         let c1 = (c0 + SCORE_CHUNK).min(n);
-        let mut cmax = f32::NEG_INFINITY;
-        for (p, sc) in (c0..c1).zip(scores.iter_mut()) {
-            *sc = dot(head.q, row(p).0) * head.scale;
-            cmax = cmax.max(*sc);
-        }
-        if cmax > max {
-            let shrink = (max - cmax).exp();
-            sum *= shrink;
-            acc.iter_mut().for_each(|a| *a *= shrink);
-            max = cmax;
-        }
-        for (p, &sc) in (c0..c1).zip(scores.iter()) {
-            let w = (sc - max).exp();
-            sum += w;
-            for (a, &x) in acc.iter_mut().zip(row(p).1) {
-                *a += w * x;
+        for (q, o) in queries.iter().zip(st.iter_mut()) {
+            for p in c0..c1.min(q.n) {
+                o.scores[p - c0] = dot(q.q, row(p).0) * kv.scale;
             }
         }
+        for (q, o) in queries.iter().zip(st.iter_mut()) {
+            let len = q.n.saturating_sub(c0).min(SCORE_CHUNK);
+            let sc = &mut o.scores[..len];
+            let cmax = sc.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            if cmax > o.max {
+                let shrink = exp(o.max - cmax);
+                o.sum *= shrink;
+                o.acc[..hd].iter_mut().for_each(|a| *a *= shrink);
+                o.max = cmax;
+            }
+            let max = o.max;
+            sc.iter_mut().for_each(|v| *v = exp(*v - max));
+            o.sum = sc.iter().fold(o.sum, |s, &w| s + w);
+        }
+        // Query by query, so that its accumulator stays in registers (the chunk's values
+        // stay in L1 for the next query).
+        for (q, o) in queries.iter().zip(st.iter_mut()) {
+            let mut acc = [0f32; MAX_HEAD_DIM];
+            let acc = &mut acc[..hd];
+            acc.copy_from_slice(&o.acc[..hd]);
+            for p in c0..c1.min(q.n) {
+                let w = o.scores[p - c0];
+                for (a, &x) in acc.iter_mut().zip(row(p).1) {
+                    *a += w * x;
+                }
+            }
+            o.acc[..hd].copy_from_slice(acc);
+        }
     }
-    for (o, a) in out.iter_mut().zip(acc.iter()) {
-        *o = a / sum;
+    for (out, o) in out.chunks_exact_mut(hd).zip(st.iter()) {
+        for (y, &a) in out.iter_mut().zip(&o.acc[..hd]) {
+            *y = a / o.sum;
+        }
+    }
+}
+
+/// One query's online softmax: its weighted sum of values, the scores of the current chunk,
+/// the running maximum and the sum of weights.
+#[derive(Clone, Copy)]
+struct Online {
+    acc: [f32; MAX_HEAD_DIM],
+    scores: [f32; SCORE_CHUNK],
+    max: f32,
+    sum: f32,
+}
+
+/// e^x (softmax weights, SiLU) within 3 ulp, in plain arithmetic that vectorizes:
+/// x = k·ln 2 + r with |r| ≤ ln 2 / 2, e^r by its Taylor polynomial of degree 6, times 2^k
+/// put into the exponent bits. Below −87 (where e^x nears the smallest normal float) it is
+/// 0, above 88 infinite.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
+    let xc = x.clamp(-87.0, 88.0);
+    let kr = xc * std::f32::consts::LOG2_E + ROUND;
+    let k = kr - ROUND;
+    let r = xc - k * 0.693_145_75 - k * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let two_k = f32::from_bits(((kr.to_bits() as i32 - ROUND.to_bits() as i32 + 127) << 23) as u32);
+    if x < -87.0 {
+        0.0
+    } else if x > 88.0 {
+        f32::INFINITY
+    } else {
+        p * two_k
     }
 }
 
@@ -851,5 +1003,29 @@ fn rope(x: &mut [f32], table: &[f32], style: RopeStyle) {
             head[a] = x0 * cos[i] - x1 * sin[i];
             head[b] = x0 * sin[i] + x1 * cos[i];
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// e^x is within 3 ulp of the exact value from −87 to 88 (2.97 measured), 0 below,
+    /// infinite above.
+    #[test]
+    fn exp_is_within_three_ulp() {
+        let mut worst = 0f64;
+        for i in 0..=2_000_000u32 {
+            let x = -87.0 + 175.0 * i as f32 / 2_000_000.0;
+            let want = (x as f64).exp();
+            let pow2 = f32::from_bits((want as f32).to_bits() & 0x7f80_0000);
+            let ulp = (f32::EPSILON * pow2) as f64;
+            worst = worst.max((exp(x) as f64 - want).abs() / ulp);
+        }
+        assert!(worst <= 3.0, "worst error {worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(-88.0), 0.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(89.0), f32::INFINITY);
     }
 }

@@ -40,6 +40,10 @@ use crate::train::{self, TrainConfig, TrainError};
 /// Entries per memory layer in each of M+ and M- unless the options say otherwise.
 pub const DEFAULT_BANK_CAPACITY: usize = 4096;
 
+/// Rows per forward pass of a prompt: the tiled matmuls widen each weight group once per
+/// chunk, and each chunk costs the threads a few waits per block.
+const PREFILL_CHUNK: usize = 128;
+
 /// Everything that can stop the runtime; each message says what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum RuntimeError {
@@ -455,7 +459,7 @@ impl Runtime {
         };
         Ok(Self {
             gpu,
-            scratch: model.scratch(64, branches),
+            scratch: model.scratch(PREFILL_CHUNK, branches),
             pending: Pending::new(&shape, opts.pending),
             rec: Reconstruction::new(&shape),
             tok,
@@ -671,7 +675,9 @@ impl Runtime {
             return Err(RuntimeError::Options("no GPU path".into()));
         };
         g.state.reset(Some(&g.prefixes[di]))?;
-        g.state.prompt(&g.model, tokens)?;
+        g.state.read_prompt(&g.model, tokens)?;
+        let t_body = Instant::now();
+        g.state.write_memory(&g.model)?;
         let t2 = Instant::now();
         let ablation = self.opts.ablation.branches();
         let codes = g.state.procedure().map(<[u8]>::to_vec);
@@ -724,9 +730,8 @@ impl Runtime {
             validation,
             latency: Latency {
                 ground: t1 - t0,
-                prefill: (t2 - t1) + (t4 - t3),
-                // On the device the write runs inside the prompt's forward: in prefill.
-                memory: Duration::ZERO,
+                prefill: (t_body - t1) + (t4 - t3),
+                memory: t2 - t_body,
                 reconstruct: t3 - t2,
                 decode: t5 - t4,
             },

@@ -21,6 +21,7 @@ pub fn kernels() -> Option<Kernels> {
             |w, x, out| by_rows!(nibbles::<20, false>, w, x, out),
             |w, x, out| by_rows!(bytes, w, x, out),
         ],
+        tiles: None,
     })
 }
 

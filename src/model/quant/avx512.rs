@@ -16,7 +16,8 @@ use super::{ActBlock, Isa, Kernels};
 
 /// The AVX-512 VNNI kernels, if this CPU supports them.
 pub fn kernels() -> Option<Kernels> {
-    let ok = is_x86_feature_detected!("avx512f")
+    let ok = is_x86_feature_detected!("avx2")
+        && is_x86_feature_detected!("avx512f")
         && is_x86_feature_detected!("avx512bw")
         && is_x86_feature_detected!("avx512dq")
         && is_x86_feature_detected!("avx512vl")
@@ -30,19 +31,20 @@ pub fn kernels() -> Option<Kernels> {
             |w, x, out| by_rows!(nibbles::<20, false>, w, x, out),
             |w, x, out| by_rows!(bytes, w, x, out),
         ],
+        tiles: Some(super::tile512::tiles()),
     })
 }
 
 /// `[a; 8] ++ [b; 8]`: the scales of two blocks, one per half of a register.
 #[inline(always)]
-unsafe fn pair(a: f32, b: f32) -> __m512 {
+pub(super) unsafe fn pair(a: f32, b: f32) -> __m512 {
     // SAFETY: register-only intrinsics, AVX-512 F/DQ enabled by the caller.
     unsafe { _mm512_insertf32x8(_mm512_set1_ps(a), _mm256_set1_ps(b), 1) }
 }
 
 /// The 32 activation bytes of `a` then those of `b`.
 #[inline(always)]
-unsafe fn act_pair(a: &ActBlock, b: &ActBlock) -> __m512i {
+pub(super) unsafe fn act_pair(a: &ActBlock, b: &ActBlock) -> __m512i {
     // SAFETY: each `qs` has 32 readable bytes; AVX-512 F enabled by the caller.
     unsafe {
         let lo = _mm256_loadu_si256(a.qs.as_ptr() as *const __m256i);
@@ -54,7 +56,7 @@ unsafe fn act_pair(a: &ActBlock, b: &ActBlock) -> __m512i {
 /// The nibbles of two blocks' 16 bytes each (at `p0`, `p1`) as 64 bytes in element order:
 /// low nibbles of the first block, its high nibbles, then the second block's.
 #[inline(always)]
-unsafe fn nibble_pair(p0: *const u8, p1: *const u8) -> __m512i {
+pub(super) unsafe fn nibble_pair(p0: *const u8, p1: *const u8) -> __m512i {
     // SAFETY: `p0` and `p1` point to 16 readable bytes each; AVX-512 F/BW enabled.
     unsafe {
         let qs = _mm256_set_m128i(
@@ -70,7 +72,7 @@ unsafe fn nibble_pair(p0: *const u8, p1: *const u8) -> __m512i {
 
 /// A nibble block's `d` and offset `m` (Q4_0: −8·d; Q4_1: stored after `d`).
 #[inline(always)]
-unsafe fn scales<const Q4_0: bool>(b: *const u8) -> (f32, f32) {
+pub(super) unsafe fn scales<const Q4_0: bool>(b: *const u8) -> (f32, f32) {
     // SAFETY: `b` points to a whole block, d (and m) first; F16C enabled by the caller.
     unsafe {
         let d = f16_at(b);

@@ -8,7 +8,10 @@
 //! AVX2, on x86-64; NEON on aarch64; portable scalar code elsewhere); `scalar` is the
 //! reference the SIMD kernels are tested against. Every kernel multiplies one weight row
 //! with up to [`MAX_ROWS`] activation rows at once, so that batched rows (a prefill, the
-//! two contrastive branches) read and widen each weight block once.
+//! two contrastive branches) read and widen each weight block once. Where the kernels
+//! have a tiled path (AVX-512 VNNI), a matmul of more rows (a prefill chunk) runs register
+//! tiles of several weight rows × several activation rows instead, bit-identical to the
+//! row kernels, so that logits still do not depend on how rows are batched.
 
 pub mod mapped;
 pub mod scalar;
@@ -38,6 +41,8 @@ mod avx2;
 mod avx512;
 #[cfg(target_arch = "aarch64")]
 mod neon;
+#[cfg(target_arch = "x86_64")]
+mod tile512;
 
 use candle_core::quantized::GgmlDType;
 use rayon::prelude::*;
@@ -100,22 +105,55 @@ pub struct ActBlock {
     pub qs: [i8; BLOCK],
 }
 
-/// Quantizes `x` (a multiple of 32 long) into `out` (`x.len() / 32` blocks).
+/// Quantizes `x` (a multiple of 32 long) into `out` (`x.len() / 32` blocks). Compiled a
+/// second time with AVX2 where the CPU has it (the same results: nothing is reordered).
 pub fn quantize_act(x: &[f32], out: &mut [ActBlock]) {
     debug_assert_eq!(x.len(), out.len() * BLOCK);
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 was detected.
+        return unsafe { quantize_avx2(x, out) };
+    }
+    quantize_blocks(x, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn quantize_avx2(x: &[f32], out: &mut [ActBlock]) {
+    quantize_blocks(x, out);
+}
+
+/// Per block: d = max |x| / 127, q = x / d rounded half away from zero (as `f32::round`,
+/// written so that it vectorizes: add ±(0.5 − 2⁻²⁵), truncate), s = d · Σ q.
+#[inline(always)]
+fn quantize_blocks(x: &[f32], out: &mut [ActBlock]) {
     for (xs, b) in x.chunks_exact(BLOCK).zip(out.iter_mut()) {
-        let amax = xs.iter().fold(0f32, |m, v| m.max(v.abs()));
+        // Eight lanes of maxima; max of non-negative floats is exact in any order.
+        let mut lanes = [0f32; 8];
+        for c in xs.chunks_exact(8) {
+            for (m, v) in lanes.iter_mut().zip(c) {
+                *m = m.max(v.abs());
+            }
+        }
+        let amax = lanes.iter().fold(0f32, |m, &v| m.max(v));
         let d = amax / 127.0;
         let id = if d > 0.0 { 1.0 / d } else { 0.0 };
         let mut sum = 0i32;
         for (q, &v) in b.qs.iter_mut().zip(xs) {
-            let r = (v * id).round() as i8;
+            let r = round(v * id) as i8;
             *q = r;
             sum += r as i32;
         }
         b.d = d;
         b.s = d * sum as f32;
     }
+}
+
+/// `v.round()` (half away from zero) for |v| < 2²³, in operations that vectorize: the
+/// largest float below 0.5 with v's sign, added, then truncated by the integer cast.
+#[inline(always)]
+fn round(v: f32) -> i32 {
+    (v + 0.499_999_97f32.copysign(v)) as i32
 }
 
 /// The most activation rows a kernel multiplies with one weight row at a time.
@@ -126,6 +164,23 @@ pub const MAX_ROWS: usize = 4;
 /// widened once for all the rows. Row `r`'s result is bit-identical to a call with that
 /// row alone, so that logits do not depend on how rows are batched.
 pub type RowsFn = fn(w: &[u8], x: &[ActBlock], out: &mut [f32]);
+
+/// Where a tiled kernel's results go: the matmul's output width `n` and the first weight
+/// row (`j0`) and activation row (`r0`) of the tile.
+#[derive(Debug, Clone, Copy)]
+struct Tile {
+    n: usize,
+    j0: usize,
+    r0: usize,
+}
+
+/// Weight rows of a tiled kernel's register tile.
+const TILE_ROWS: usize = 4;
+
+/// Weight rows `at.j0..` (`w`: a multiple of [`TILE_ROWS`], `ty` blocks) times
+/// every activation row of `x` (`kb` blocks each, `kb` even), result `(r, j)` written to
+/// `out[(at.r0 + r) · at.n + j]`; each result bit-identical to the row kernel's.
+type TileFn = fn(w: &[u8], x: &[ActBlock], kb: usize, at: Tile, out: &SharedOut);
 
 /// The instruction set a [`Kernels`] uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -143,6 +198,8 @@ pub enum Isa {
 pub struct Kernels {
     isa: Isa,
     rows: [RowsFn; 3],
+    /// The tiled path for many rows, where this ISA has one.
+    tiles: Option<[TileFn; 3]>,
 }
 
 impl Kernels {
@@ -172,7 +229,22 @@ impl Kernels {
                 scalar::rows::<{ WeightType::Q4_1 as u8 }>,
                 scalar::rows::<{ WeightType::Q8_0 as u8 }>,
             ],
+            tiles: None,
         }
+    }
+
+    /// The same kernels without their tiled path: every matmul then runs the row kernels
+    /// (to compare the two).
+    pub fn without_tiles(self) -> Self {
+        Self {
+            tiles: None,
+            ..self
+        }
+    }
+
+    /// Whether matmuls of many rows run register tiles (see [`matmul_fused`]).
+    pub fn tiled(&self) -> bool {
+        self.tiles.is_some()
     }
 
     pub fn isa(&self) -> Isa {
@@ -195,11 +267,15 @@ impl Kernels {
 /// Weight rows per task when a matmul has at most [`MAX_ROWS`] rows (decode): small, so
 /// that two threads get even shares of a 576-row matrix.
 const DECODE_TILE: usize = 16;
-/// Weight rows per task for more rows (prefill): a slice that stays in L1 while the
-/// task's activation rows are multiplied with it.
+/// Weight rows per task for more rows (prefill) on the row kernels: a slice that stays in
+/// L1 while the task's activation rows are multiplied with it.
 const COL_TILE: usize = 64;
-/// Activation rows per task for more rows than [`MAX_ROWS`].
+/// Activation rows per task for more rows than [`MAX_ROWS`] on the row kernels.
 const ROW_TILE: usize = 32;
+/// Weight rows and activation rows per task on a tiled path: every group of weight rows is
+/// widened once for up to 128 activation rows (a whole prefill chunk of the runtime), and a
+/// 576-row matrix still gives 18 tasks to share between the threads.
+const TILED_TASK: (usize, usize) = (32, 128);
 
 /// `out[m][n] = Σ_k w[n][k] · x[m][k]` for a weight matrix of `n` rows × `k` columns stored
 /// as `ty` blocks in `w`, and `m` activation rows of `k / 32` blocks each in `x`.
@@ -226,16 +302,22 @@ pub struct Part<'a> {
 
 /// Several matrices applied to the same `m` activation rows (q, k and v; gate and up), in
 /// one parallel pass: one wait for the threads per group, not per matrix. Each task takes
-/// a tile of weight rows and multiplies every weight row of it with up to [`MAX_ROWS`]
-/// activation rows at once, so a batch of two rows (the contrastive branches) reads and
-/// widens the weights once.
+/// a tile of weight rows and activation rows. With at most [`MAX_ROWS`] rows, or without a
+/// tiled path, it multiplies every weight row with up to [`MAX_ROWS`] activation rows at
+/// once (so a batch of two rows, the contrastive branches, reads and widens the weights
+/// once); with more rows and a tiled path, register tiles of several weight rows × several
+/// activation rows (the same results to the bit). Weight rows left over by a tile's height
+/// take the row kernel.
 pub fn matmul_fused(kernels: &Kernels, (m, k): (usize, usize), x: &[ActBlock], parts: &mut [Part]) {
     let kb = k / BLOCK;
     debug_assert_eq!(x.len(), m * kb);
-    let (col_tile, row_tile) = if m <= MAX_ROWS {
-        (DECODE_TILE, MAX_ROWS)
-    } else {
-        (COL_TILE, ROW_TILE)
+    let tiles = kernels
+        .tiles
+        .filter(|_| m > MAX_ROWS && kb.is_multiple_of(2));
+    let (col_tile, row_tile) = match tiles {
+        Some(_) => TILED_TASK,
+        None if m <= MAX_ROWS => (DECODE_TILE, MAX_ROWS),
+        None => (COL_TILE, ROW_TILE),
     };
     let row_tiles = m.div_ceil(row_tile);
     parts.par_iter_mut().for_each(|p| {
@@ -243,15 +325,25 @@ pub fn matmul_fused(kernels: &Kernels, (m, k): (usize, usize), x: &[ActBlock], p
         let row_bytes = p.ty.row_bytes(k);
         debug_assert_eq!(p.w.len(), n * row_bytes);
         let (rows_fn, w) = (kernels.rows(p.ty), p.w);
+        let tile_fn = tiles.map(|t| t[p.ty as usize]);
         let out = SharedOut::new(p.out);
         let col_tiles = n.div_ceil(col_tile);
         (0..col_tiles * row_tiles).into_par_iter().for_each(|t| {
             let (j0, r0) = ((t % col_tiles) * col_tile, (t / col_tiles) * row_tile);
             let (j1, r1) = ((j0 + col_tile).min(n), (r0 + row_tile).min(m));
+            let rest = match tile_fn {
+                Some(tile) => {
+                    let rest = j0 + (j1 - j0) / TILE_ROWS * TILE_ROWS;
+                    let (w, x) = (&w[j0 * row_bytes..rest * row_bytes], &x[r0 * kb..r1 * kb]);
+                    tile(w, x, kb, Tile { n, j0, r0 }, &out);
+                    rest
+                }
+                None => j0,
+            };
             for r in (r0..r1).step_by(MAX_ROWS) {
                 let g = (r1 - r).min(MAX_ROWS);
                 let xs = &x[r * kb..(r + g) * kb];
-                for j in j0..j1 {
+                for j in rest..j1 {
                     let mut o = [0f32; MAX_ROWS];
                     rows_fn(&w[j * row_bytes..(j + 1) * row_bytes], xs, &mut o[..g]);
                     for (i, &v) in o[..g].iter().enumerate() {
@@ -339,6 +431,24 @@ pub(crate) mod tests {
         let mut a = vec![ActBlock::default(); cols / BLOCK];
         quantize_act(&x, &mut a);
         a
+    }
+
+    /// The vectorizable rounding is `f32::round` on every value an activation can take.
+    #[test]
+    fn rounding_equals_f32_round() {
+        let mut rng = Lcg(17);
+        let check = |v: f32| assert_eq!(round(v), v.round() as i32, "{v}");
+        for i in -300..=300 {
+            let half = i as f32 * 0.5;
+            for v in [half, half.next_up(), half.next_down()] {
+                check(v);
+            }
+        }
+        for _ in 0..1_000_000 {
+            check(rng.f32() * 128.0);
+        }
+        check(0.0);
+        check(-0.0);
     }
 
     #[test]
@@ -505,26 +615,52 @@ pub(crate) mod tests {
     }
 
     /// The tiled, threaded matmul gives exactly the dot of each (row, weight row) pair, for
-    /// single rows (decode) and tiles with a ragged end (prefill).
+    /// every kernel set this CPU runs (with its tiled path, if it has one, and without):
+    /// single rows (decode), tiles with a ragged end (prefill), weight rows left over by
+    /// the register tiles, and odd block counts (which take the row kernels).
     #[test]
     fn matmul_equals_rowwise_dots() {
-        let kernels = Kernels::detect();
         let mut rng = Lcg(5);
-        let (n, k) = (130, 96);
-        for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
-            let w: Vec<u8> = (0..n).flat_map(|_| random_row(&mut rng, ty, k)).collect();
-            for m in [1, 2, 3, 4, 5, 8, 19, 33, 70] {
-                let x: Vec<ActBlock> = (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
-                let mut out = vec![0f32; m * n];
-                matmul(&kernels, ty, &w, (m, n, k), &x, &mut out);
-                let rb = ty.row_bytes(k);
-                for r in 0..m {
-                    for j in 0..n {
-                        let want = kernels.dot(ty, &w[j * rb..(j + 1) * rb], &x[r * 3..r * 3 + 3]);
-                        assert_eq!(out[r * n + j], want);
+        let n = 130;
+        let mut tiled = false;
+        for kernels in Kernels::available()
+            .into_iter()
+            .flat_map(|k| [k, k.without_tiles()])
+        {
+            tiled |= kernels.tiled();
+            for ty in [WeightType::Q4_0, WeightType::Q4_1, WeightType::Q8_0] {
+                for k in [64, 96, 576] {
+                    let (kb, rb) = (k / BLOCK, ty.row_bytes(k));
+                    let w: Vec<u8> = (0..n).flat_map(|_| random_row(&mut rng, ty, k)).collect();
+                    for m in [1, 2, 3, 4, 5, 8, 19, 33, 70] {
+                        let x: Vec<ActBlock> =
+                            (0..m).flat_map(|_| random_act(&mut rng, k)).collect();
+                        let mut out = vec![0f32; m * n];
+                        matmul(&kernels, ty, &w, (m, n, k), &x, &mut out);
+                        for r in 0..m {
+                            for j in 0..n {
+                                let want = kernels.dot(
+                                    ty,
+                                    &w[j * rb..(j + 1) * rb],
+                                    &x[r * kb..(r + 1) * kb],
+                                );
+                                assert_eq!(
+                                    out[r * n + j].to_bits(),
+                                    want.to_bits(),
+                                    "{:?} (tiled: {}) {ty:?} k {k} m {m}: row {r}, column {j}",
+                                    kernels.isa(),
+                                    kernels.tiled()
+                                );
+                            }
+                        }
                     }
                 }
             }
         }
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
+            assert!(tiled, "the AVX-512 VNNI kernels have a tiled path");
+        }
+        let _ = tiled;
     }
 }

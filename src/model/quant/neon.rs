@@ -19,6 +19,7 @@ pub fn kernels() -> Option<Kernels> {
             |w, x, out| each_row(dot_q4_1, w, x, out),
             |w, x, out| each_row(dot_q8_0, w, x, out),
         ],
+        tiles: None,
     })
 }
 
