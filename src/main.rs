@@ -23,6 +23,98 @@ struct Cli {
     command: Command,
 }
 
+/// `nesypr eval`'s arguments (also the format of each line of a `--batch` file).
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
+    /// virtualhome-environment.
+    #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split", "summary", "batch"])]
+    suite: Option<String>,
+    /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
+    /// follow-minus, without-book, base (no memory module), planner, planner-optimal or
+    /// fast-downward (lama-first; NESYPR_FD names its fast-downward.py).
+    #[arg(long, default_value = "full")]
+    config: String,
+    /// The runtime's decoding constraint: none, grammar or applicable.
+    #[arg(long, default_value = "none")]
+    constrain: String,
+    /// The bundle folder (default: models/ and the suite's domain).
+    #[arg(long)]
+    bundle: Option<PathBuf>,
+    /// Tokens a plan may have.
+    #[arg(long, default_value_t = 128)]
+    max_tokens: usize,
+    /// CPU threads of each runtime.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Where the model runs: cpu (our kernels) or cuda[:N] (a build with --features cuda;
+    /// docs/device.md).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// The GPU path's weight type: f16, bf16 or f32.
+    #[arg(long, default_value = "f16")]
+    dtype: String,
+    /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
+    #[arg(long)]
+    seeds: Option<usize>,
+    /// Task sets, comma-separated (default: all of the suite's).
+    #[arg(long, value_delimiter = ',')]
+    sets: Vec<String>,
+    /// The first N tasks of each order only.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Fraction of the observation's facts removed (seeded), open loop.
+    #[arg(long, default_value_t = 0.0)]
+    drop: f64,
+    /// Phases of the CSR curve and the continual analysis.
+    #[arg(long, default_value_t = 15)]
+    phases: usize,
+    /// Re-evaluate the tasks met so far after every phase (FWT, BWT, FR, RR).
+    #[arg(long)]
+    continual: bool,
+    /// Closed-loop step budget.
+    #[arg(long, default_value_t = 30)]
+    step_budget: usize,
+    /// The planner's time limit per plan, seconds.
+    #[arg(long)]
+    timeout: Option<f64>,
+    #[arg(long, default_value = "eval/results")]
+    out: PathBuf,
+    /// Streams (task set × order) run at once, each on its own thread with its own agent.
+    #[arg(long, default_value_t = 1)]
+    parallel: usize,
+    /// Seconds after which no stream starts (those in flight finish); each run is recorded
+    /// with the streams that ran.
+    #[arg(long)]
+    deadline: Option<f64>,
+    /// Seconds after which a stream still running is abandoned (not recorded).
+    #[arg(long)]
+    cutoff: Option<f64>,
+    /// A file of runs, one `nesypr eval` argument line each (`#` comments), run as one
+    /// pool of streams under this command's --parallel and --deadline.
+    #[arg(long)]
+    batch: Option<PathBuf>,
+    /// Recompute eval/optimal.json (A*, LM-cut on every problem) and the VirtualHome
+    /// split from it, then exit.
+    #[arg(long)]
+    refresh_cache: bool,
+    /// Re-derive only the VirtualHome split from the committed eval/optimal.json, then
+    /// exit.
+    #[arg(long)]
+    refresh_split: bool,
+    /// Only rebuild eval/results/README.md and the plots from the recorded runs.
+    #[arg(long)]
+    summary: bool,
+}
+
+/// One line of a `--batch` file.
+#[derive(Parser)]
+#[command(no_binary_name = true)]
+struct BatchLine {
+    #[command(flatten)]
+    args: EvalArgs,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Print the architecture, tokenizer and tensor types of a GGUF model file.
@@ -87,64 +179,7 @@ enum Command {
     /// Continual evaluation on a suite (the paper's experiments): seeded orders, binary
     /// feedback only; writes eval/results/SUITE/CONFIG.{json,md} and rebuilds the summary
     /// (eval/results/README.md) with the paper's numbers and the CSR plots.
-    Eval {
-        /// minecraft, rearrangement, glibrearrangement, virtualhome-behavior or
-        /// virtualhome-environment.
-        #[arg(long, required_unless_present_any = ["refresh_cache", "refresh_split", "summary"])]
-        suite: Option<String>,
-        /// The agent: full (NeSyPr), plus-only, minus-only, without-cp, follow-plus,
-        /// follow-minus, without-book, base (no memory module), planner or planner-optimal.
-        #[arg(long, default_value = "full")]
-        config: String,
-        /// The runtime's decoding constraint: none, grammar or applicable.
-        #[arg(long, default_value = "none")]
-        constrain: String,
-        /// The bundle folder (default: models/ and the suite's domain).
-        #[arg(long)]
-        bundle: Option<PathBuf>,
-        /// Tokens a plan may have.
-        #[arg(long, default_value_t = 128)]
-        max_tokens: usize,
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
-        /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
-        #[arg(long)]
-        seeds: Option<usize>,
-        /// Task sets, comma-separated (default: all of the suite's).
-        #[arg(long, value_delimiter = ',')]
-        sets: Vec<String>,
-        /// The first N tasks of each order only.
-        #[arg(long)]
-        limit: Option<usize>,
-        /// Fraction of the observation's facts removed (seeded), open loop.
-        #[arg(long, default_value_t = 0.0)]
-        drop: f64,
-        /// Phases of the CSR curve and the continual analysis.
-        #[arg(long, default_value_t = 15)]
-        phases: usize,
-        /// Re-evaluate the tasks met so far after every phase (FWT, BWT, FR, RR).
-        #[arg(long)]
-        continual: bool,
-        /// Closed-loop step budget.
-        #[arg(long, default_value_t = 30)]
-        step_budget: usize,
-        /// The planner's time limit per plan, seconds.
-        #[arg(long)]
-        timeout: Option<f64>,
-        #[arg(long, default_value = "eval/results")]
-        out: PathBuf,
-        /// Recompute eval/optimal.json (A*, LM-cut on every problem) and the VirtualHome
-        /// split from it, then exit.
-        #[arg(long)]
-        refresh_cache: bool,
-        /// Re-derive only the VirtualHome split from the committed eval/optimal.json, then
-        /// exit.
-        #[arg(long)]
-        refresh_split: bool,
-        /// Only rebuild eval/results/README.md and the plots from the recorded runs.
-        #[arg(long)]
-        summary: bool,
-    },
+    Eval(EvalArgs),
     /// A whole plan for a task in one inference, with contrastive planning against the
     /// procedure banks; prints the plan, its validation and the latency split.
     Plan {
@@ -379,59 +414,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 );
             }
         }
-        Command::Eval {
-            suite,
-            config,
-            constrain,
-            bundle,
-            max_tokens,
-            threads,
-            seeds,
-            sets,
-            limit,
-            drop,
-            phases,
-            continual,
-            step_budget,
-            timeout,
-            out,
-            refresh_cache,
-            refresh_split,
-            summary,
-        } => {
-            if summary {
-                eval::report::summary(&out)?;
-                return Ok(ExitCode::SUCCESS);
-            }
-            if refresh_cache || refresh_split {
-                eval::run::refresh_cache(refresh_cache)?;
-                return Ok(ExitCode::SUCCESS);
-            }
-            let suite = suite.unwrap_or_default();
-            let args = eval::AgentArgs {
-                config,
-                constrain,
-                bundle,
-                timeout_s: timeout,
-                threads,
-                max_plan_tokens: max_tokens,
-            };
-            let opts = eval::EvalOptions {
-                agent: eval::AgentSpec::parse(&args, &suite)?,
-                suite,
-                orders: seeds,
-                sets,
-                limit,
-                drop,
-                phases,
-                continual,
-                step_budget,
-                out,
-                command: std::env::args().collect::<Vec<_>>().join(" "),
-            };
-            let r = eval::run(&opts)?;
-            println!("{}", eval::report::run_markdown(&r));
-        }
+        Command::Eval(args) => return run_eval(&args),
         Command::Plan {
             bundle,
             domain,
@@ -581,6 +564,100 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `nesypr eval`: one run, a batch of runs, or the caches and summary.
+fn run_eval(a: &EvalArgs) -> Result<ExitCode> {
+    if a.summary {
+        eval::report::summary(&a.out)?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    if a.refresh_cache || a.refresh_split {
+        eval::run::refresh_cache(a.refresh_cache)?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    let secs = |s: Option<f64>| s.map(std::time::Duration::try_from_secs_f64).transpose();
+    let schedule = eval::run::Schedule {
+        parallel: a.parallel,
+        deadline: secs(a.deadline)?,
+        cutoff: secs(a.cutoff)?,
+    };
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let Some(file) = &a.batch else {
+        let r = eval::run::run_parallel(&eval_options(a, command)?, schedule)?;
+        println!("{}", eval::report::run_markdown(&r));
+        return Ok(ExitCode::SUCCESS);
+    };
+    let text =
+        std::fs::read_to_string(file).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let mut runs = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let at = |e: &dyn std::fmt::Display| anyhow::anyhow!("{}:{}: {e}", file.display(), n + 1);
+        let l = BatchLine::try_parse_from(line.split_whitespace()).map_err(|e| at(&e))?;
+        let b = &l.args;
+        if b.batch.is_some() || b.summary || b.refresh_cache || b.refresh_split {
+            return Err(at(
+                &"a batch line is one run (no --batch, --summary, --refresh-*)",
+            ));
+        }
+        if b.parallel != 1 || b.deadline.is_some() || b.cutoff.is_some() {
+            return Err(at(
+                &"--parallel, --deadline and --cutoff belong to the batch's command",
+            ));
+        }
+        runs.push(eval_options(&l.args, format!("{command} # {line}")).map_err(|e| at(&e))?);
+    }
+    let mut failed = false;
+    for f in eval::run::run_batch(&runs, schedule)? {
+        match f.result {
+            Ok(Some(r)) => {
+                let tasks: usize = r.sets.iter().map(|s| s.tasks * s.streams.len()).sum();
+                println!("{}: {tasks} tasks, {:.0} s", f.name, r.meta.stream_s);
+            }
+            Ok(None) => println!("{}: not run (deadline)", f.name),
+            Err(e) => {
+                failed = true;
+                println!("{}: error: {e}", f.name);
+            }
+        }
+    }
+    Ok(if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// The run `a` describes.
+fn eval_options(a: &EvalArgs, command: String) -> Result<eval::EvalOptions> {
+    let suite = a.suite.clone().unwrap_or_default();
+    let args = eval::AgentArgs {
+        config: a.config.clone(),
+        constrain: a.constrain.clone(),
+        bundle: a.bundle.clone(),
+        timeout_s: a.timeout,
+        threads: a.threads,
+        max_plan_tokens: a.max_tokens,
+        device: a.device.clone(),
+        dtype: a.dtype.clone(),
+    };
+    Ok(eval::EvalOptions {
+        agent: eval::AgentSpec::parse(&args, &suite)?,
+        suite,
+        orders: a.seeds,
+        sets: a.sets.clone(),
+        limit: a.limit,
+        drop: a.drop,
+        phases: a.phases,
+        continual: a.continual,
+        step_budget: a.step_budget,
+        out: a.out.clone(),
+        command,
+    })
 }
 
 /// The error and its causes, each said once: a message that already ends with its cause's

@@ -5,8 +5,9 @@ use std::path::Path;
 use std::process::Command;
 
 use nesypr::eval::optimal::{OPTIMAL_FILE, Optimal};
-use nesypr::eval::suite::{SPLIT_FILE, VhSplit};
+use nesypr::eval::suite::{HARDEST_TASKS, SPLIT_FILE, VhSplit, task_type};
 use nesypr::eval::{Loop, RunResult};
+use nesypr::train::TrainConfig;
 
 /// Runs `nesypr eval ARGS --out OUT` and reads back `OUT/SUITE/LABEL.json`.
 fn eval_as(out: &Path, label: &str, args: &[&str]) -> RunResult {
@@ -24,9 +25,14 @@ fn eval_as(out: &Path, label: &str, args: &[&str]) -> RunResult {
     serde_json::from_str(&text).expect("results parse")
 }
 
-/// The same, with the label `--config` and `--drop` give.
+/// The same, with the label `--config`, `--drop` and `--continual` give.
 fn eval(out: &Path, args: &[&str]) -> RunResult {
     let config = args[args.iter().position(|&a| a == "--config").unwrap() + 1];
+    let continual = if args.contains(&"--continual") {
+        "-continual"
+    } else {
+        ""
+    };
     let drop = args
         .iter()
         .position(|&a| a == "--drop")
@@ -36,7 +42,7 @@ fn eval(out: &Path, args: &[&str]) -> RunResult {
                 (args[i + 1].parse::<f64>().unwrap() * 100.0).round()
             )
         });
-    eval_as(out, &format!("{config}{drop}"), args)
+    eval_as(out, &format!("{config}{drop}{continual}"), args)
 }
 
 #[test]
@@ -86,7 +92,7 @@ fn planner_open_loop_smoke_with_continual_phases() {
             && p.rr == 0.0));
     }
     for f in [
-        "minecraft/planner.md",
+        "minecraft/planner-continual.md",
         "minecraft/csr-test.svg",
         "README.md",
     ] {
@@ -203,6 +209,20 @@ fn bad_options_are_clear_errors() {
 }
 
 #[test]
+fn fast_downward_needs_its_script_named() {
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--suite", "minecraft", "--config", "fast-downward"])
+        .args(["--limit", "1", "--seeds", "1", "--sets", "test", "--out"])
+        .arg(tempfile::tempdir().unwrap().path())
+        .env_remove("NESYPR_FD")
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("NESYPR_FD must name"), "{err}");
+}
+
+#[test]
 fn committed_split_follows_its_rule() {
     let opt = Optimal::read(Path::new(OPTIMAL_FILE)).unwrap();
     let problems: Vec<(String, Option<usize>)> = nesypr::eval::run::virtualhome_problems()
@@ -301,4 +321,131 @@ fn nesypr_open_loop_smoke_on_the_minecraft_bundle() {
         assert!(t.score.executable + 1 >= t.score.steps, "{t:?}");
     }
     assert!(dir.path().join("minecraft/full-applicable.md").is_file());
+}
+
+/// Runs `nesypr eval ARGS` and returns (success, stdout, stderr).
+fn nesypr_eval(args: &[&str]) -> (bool, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .arg("eval")
+        .args(args)
+        .output()
+        .expect("run nesypr");
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+#[test]
+fn a_batch_shares_one_pool_of_streams() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("results");
+    let out_s = out.to_str().unwrap();
+    let batch = dir.path().join("batch.txt");
+    std::fs::write(
+        &batch,
+        format!(
+            "# two runs, one pool\n\
+             --suite minecraft --config planner --sets test,hardest --limit 4 --seeds 3 --out {out_s}\n\
+             \n\
+             --suite glibrearrangement --config planner-optimal --sets test --limit 3 --seeds 2 --out {out_s}\n"
+        ),
+    )
+    .unwrap();
+    let b = batch.to_str().unwrap();
+    let (ok, stdout, stderr) = nesypr_eval(&["--batch", b, "--parallel", "3"]);
+    assert!(ok, "{stderr}");
+    assert!(stdout.contains("minecraft/planner: 24 tasks"), "{stdout}");
+    assert!(
+        stdout.contains("glibrearrangement/planner-optimal: 6 tasks"),
+        "{stdout}"
+    );
+    let read = |f: &str| -> RunResult {
+        serde_json::from_str(&std::fs::read_to_string(out.join(f)).unwrap()).unwrap()
+    };
+    let r = read("minecraft/planner.json");
+    assert_eq!(r.meta.parallel, 3);
+    assert!(r.meta.stream_s > 0.0);
+    let seeds = |set: usize| -> Vec<u64> { r.sets[set].streams.iter().map(|s| s.seed).collect() };
+    assert_eq!((seeds(0), seeds(1)), (vec![0, 1, 2], vec![0, 1, 2]));
+    // The hardest set: the test problems with the longest optimal plans.
+    let hard = &r.sets[1];
+    assert_eq!((hard.set.as_str(), hard.of), ("hardest", HARDEST_TASKS));
+    let opt = Optimal::read(Path::new(OPTIMAL_FILE)).unwrap();
+    let shortest = hard.streams[0]
+        .records
+        .iter()
+        .filter_map(|t| t.optimal)
+        .min()
+        .unwrap();
+    let longer = opt
+        .lengths
+        .iter()
+        .filter(|(k, v)| k.contains("minecraft_test") && v.is_some_and(|l| l > shortest))
+        .count();
+    assert!(longer < HARDEST_TASKS, "{shortest}: {longer} longer");
+    assert_eq!(
+        read("glibrearrangement/planner-optimal.json").sets[0]
+            .spl
+            .mean,
+        1.0
+    );
+
+    // Past the deadline no stream starts: nothing is recorded, and the output says so.
+    let empty = dir.path().join("empty");
+    std::fs::write(
+        &batch,
+        format!(
+            "--suite minecraft --config planner --limit 2 --seeds 1 --out {}\n",
+            empty.display()
+        ),
+    )
+    .unwrap();
+    let (ok, stdout, stderr) = nesypr_eval(&["--batch", b, "--deadline", "0"]);
+    assert!(ok, "{stderr}");
+    assert!(
+        stdout.contains("minecraft/planner: not run (deadline)"),
+        "{stdout}"
+    );
+    assert!(!empty.join("minecraft/planner.json").exists());
+
+    // A line is one run: the pool's options belong to the command.
+    std::fs::write(&batch, "--suite minecraft --parallel 4\n").unwrap();
+    let (ok, _, stderr) = nesypr_eval(&["--batch", b]);
+    assert!(!ok);
+    assert!(stderr.contains("batch.txt:1: --parallel"), "{stderr}");
+}
+
+#[test]
+fn the_virtualhome_bundle_split_replaces_the_committed_one() {
+    let (cfg, _) = TrainConfig::read(Path::new("models/virtualhome.toml")).unwrap();
+    let committed = VhSplit::read(Path::new(SPLIT_FILE)).unwrap();
+    let s = committed.adopt(&cfg, "models/virtualhome.toml").unwrap();
+    // models/virtualhome.toml's 77 / 112 / 52, less its trivial (empty-goal) problems.
+    assert_eq!((s.train.len(), s.seen.len(), s.unseen.len()), (68, 99, 52));
+    let gone: Vec<&String> = committed
+        .trivial
+        .iter()
+        .chain(&committed.unsolvable)
+        .collect();
+    let sets = [&s.train, &s.seen, &s.unseen];
+    for (i, a) in sets.iter().enumerate() {
+        assert!(a.iter().all(|p| !gone.contains(&p)));
+        assert!(a.iter().all(|p| p.starts_with("virtualhome/problem_pddl/")));
+        for b in &sets[i + 1..] {
+            assert!(a.iter().all(|p| !b.contains(p)));
+        }
+    }
+    let train_types: std::collections::HashSet<&str> =
+        s.train.iter().map(|p| task_type(p)).collect();
+    assert!(
+        s.unseen_types
+            .iter()
+            .all(|t| !train_types.contains(t.as_str()))
+    );
+    assert_eq!(s.behavior_groups, committed.behavior_groups);
+    let mut no_vh = cfg.clone();
+    no_vh.domains.clear();
+    assert!(committed.adopt(&no_vh, "x").is_err());
 }

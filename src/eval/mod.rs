@@ -17,7 +17,7 @@ use std::path::PathBuf;
 
 pub use agent::{Agent, PlannerAgent, Proposal, RuntimeAgent};
 pub use metrics::{MeanStd, Metrics, PhaseMetrics, TaskRecord};
-pub use run::{AgentArgs, AgentSpec, EvalOptions, RunResult, run};
+pub use run::{AgentArgs, AgentSpec, EvalOptions, Finished, RunResult, Schedule, run, run_batch};
 pub use suite::{Loop, SUITES, Suite, VhSplit};
 
 /// Everything that can stop an evaluation.
@@ -50,6 +50,8 @@ pub enum EvalError {
     Agent(String),
     #[error("plot: {0}")]
     Plot(String),
+    #[error("the batch's cutoff passed before the stream ended")]
+    Cutoff,
     #[error(transparent)]
     Continual(#[from] metrics::ContinualError),
     #[error(transparent)]

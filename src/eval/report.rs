@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::EvalError;
 use super::metrics::{MeanStd, PhaseMetrics};
-use super::run::{RunResult, SetResult};
+use super::run::{AgentSpec, RunResult, SetResult};
 use super::suite::SUITES;
 
 /// The paper's numbers, relative to the repository root.
@@ -67,8 +67,13 @@ pub(crate) fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
     bar
 }
 
-/// The checked-out commit (with `-dirty` when the tree has changes), for the record.
+/// The checked-out commit (with `-dirty` when the tree has changes), for the record;
+/// `NESYPR_COMMIT` says it where the binary runs outside its repository (the GPU machine
+/// gets a copy of the tree without `.git`).
 pub(crate) fn commit() -> String {
+    if let Ok(c) = std::env::var("NESYPR_COMMIT") {
+        return c;
+    }
     let git = |args: &[&str]| {
         std::process::Command::new("git")
             .args(args)
@@ -133,8 +138,22 @@ pub fn write_run(out: &Path, r: &RunResult) -> Result<(), EvalError> {
 }
 
 fn meta_line(r: &RunResult) -> String {
+    let device = match &r.options.agent {
+        AgentSpec::Nesypr { device, dtype, .. } if device != "cpu" => {
+            format!(", model on {device} ({dtype})")
+        }
+        _ => String::new(),
+    };
+    let parallel = if r.meta.parallel > 1 {
+        format!(
+            " ({} streams at once in one batch; its streams took {:.0} s together)",
+            r.meta.parallel, r.meta.stream_s
+        )
+    } else {
+        String::new()
+    };
     format!(
-        "Recorded {} on {} (load average at start: {}), commit {}, wall time {:.0} s: `{}`",
+        "Recorded {} on {}{device} (load average at start: {}), commit {}, wall time {:.0} s{parallel}: `{}`",
         r.meta.date,
         r.meta.machine,
         r.meta.load_at_start,
@@ -360,6 +379,7 @@ pub fn summary(out: &Path) -> Result<(), EvalError> {
                 );
             }
         }
+        s.push_str(&missing(suite, &mine));
         let shown = |p: &&PaperRow| {
             p.suite.as_deref() == Some(suite.name)
                 && (SHOWN.contains(&p.method.as_str()) || p.table.contains("tab:ana:abl"))
@@ -459,6 +479,48 @@ pub fn summary(out: &Path) -> Result<(), EvalError> {
         s.push('\n');
     }
     write(&out.join("README.md"), &s)
+}
+
+/// The configurations issue 10 asks for, by file name; `-drop` runs of the open loop only.
+const EXPECTED: [&str; 10] = [
+    "full",
+    "plus-only",
+    "minus-only",
+    "without-cp",
+    "follow-plus",
+    "follow-minus",
+    "without-book",
+    "base",
+    "full-grammar",
+    "full-applicable",
+];
+
+/// The table's last rows: what is not recorded for `suite`, said as such (a row of the
+/// table must never be silently absent).
+fn missing(suite: &super::Suite, mine: &[&RunResult]) -> String {
+    let have: BTreeSet<&str> = mine.iter().map(|r| r.config.as_str()).collect();
+    let mut want: Vec<String> = EXPECTED.iter().map(|c| c.to_string()).collect();
+    if suite.mode == super::Loop::Open {
+        for c in ["full", "planner", "fast-downward"] {
+            want.extend([10, 30, 50].map(|d| format!("{c}-drop{d}")));
+        }
+        want.push("full-continual".into());
+    }
+    want.push("planner".into());
+    let absent: Vec<String> = want
+        .into_iter()
+        .filter(|c| !have.contains(c.as_str()))
+        .collect();
+    let mut s = String::new();
+    if !absent.is_empty() {
+        let _ = writeln!(s, "| not run: {} | | | | | | | |", absent.join(", "));
+    }
+    // The paper's memory-less baseline is the base LM fine-tuned like NeSyPr's memory;
+    // `base` is the base LM as it ships.
+    s.push_str(
+        "| memory-less baseline (the base LM fine-tuned the same way, no memory module): not run, no such model was trained | | | | | | | |\n",
+    );
+    s
 }
 
 /// The paper's rows shown beside ours: NeSyPr, the fine-tuned memory-less baseline

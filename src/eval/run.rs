@@ -1,14 +1,17 @@
 //! One evaluation run: a suite's task sets, each in several seeded orders (one continual
-//! stream per order, the agent reset in between), optionally the 15-phase re-evaluation
-//! of Table 4, recorded as JSON + Markdown + SVG under `eval/results/<suite>/`.
+//! stream per order, each from a fresh agent), optionally the 15-phase re-evaluation of
+//! Table 4, recorded as JSON + Markdown + SVG under `eval/results/<suite>/`; and batches of
+//! runs whose streams share a pool of threads (`--parallel`, `--batch`) under a deadline.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use super::agent::{Agent, PlannerAgent, RuntimeAgent};
+use super::agent::{Agent, FastDownwardAgent, PlannerAgent, RuntimeAgent};
 use super::drive::{Episode, closed_loop, drop_facts, open_loop};
 use super::metrics::{self, MeanStd, Metrics, PhaseMetrics, TaskRecord};
 use super::optimal::{OPTIMAL_FILE, Optimal};
@@ -34,6 +37,12 @@ pub enum AgentSpec {
         without_memory: bool,
         threads: usize,
         max_plan_tokens: usize,
+        /// Where the model runs: `cpu` (our kernels) or `cuda[:N]` (docs/device.md).
+        #[serde(default = "cpu")]
+        device: String,
+        /// The GPU path's weight type (f16, bf16, f32).
+        #[serde(default = "f16")]
+        dtype: String,
     },
     /// The symbolic planner: satisficing (lazy GBFS, h_FF) or optimal (A*, LM-cut),
     /// within `timeout_s` per plan.
@@ -41,6 +50,8 @@ pub enum AgentSpec {
         optimal: bool,
         timeout_s: Option<f64>,
     },
+    /// Fast Downward, lama-first, within `timeout_s` per plan (`agent::FastDownwardAgent`).
+    FastDownward { timeout_s: Option<f64> },
 }
 
 impl AgentSpec {
@@ -77,6 +88,10 @@ impl AgentSpec {
                 }
                 s
             }
+            AgentSpec::FastDownward { timeout_s } => match timeout_s {
+                Some(t) => format!("fast-downward-{t}s"),
+                None => "fast-downward".into(),
+            },
         }
     }
 
@@ -90,6 +105,8 @@ impl AgentSpec {
                 without_memory,
                 threads,
                 max_plan_tokens,
+                device,
+                dtype,
             } => {
                 let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
                 let opts = RuntimeOptions {
@@ -101,6 +118,8 @@ impl AgentSpec {
                     max_plan_tokens: *max_plan_tokens,
                     // The closed loop executes one action per observation.
                     max_actions: (mode == Loop::Closed).then_some(1),
+                    device: device.parse().map_err(|e| bad(&e))?,
+                    device_dtype: dtype.parse().map_err(|e| bad(&e))?,
                     ..RuntimeOptions::default()
                 };
                 Ok(Box::new(RuntimeAgent::open(bundle, opts)?))
@@ -111,14 +130,20 @@ impl AgentSpec {
                 } else {
                     planner::Config::satisficing()
                 };
-                let timeout = timeout_s
-                    .map(Duration::try_from_secs_f64)
-                    .transpose()
-                    .map_err(|e| EvalError::Agent(format!("planner timeout: {e}")))?;
-                Ok(Box::new(PlannerAgent::new(cfg, timeout)))
+                Ok(Box::new(PlannerAgent::new(cfg, seconds(*timeout_s)?)))
+            }
+            AgentSpec::FastDownward { timeout_s } => {
+                Ok(Box::new(FastDownwardAgent::new(seconds(*timeout_s)?)?))
             }
         }
     }
+}
+
+/// A time budget in seconds.
+fn seconds(s: Option<f64>) -> Result<Option<Duration>, EvalError> {
+    s.map(Duration::try_from_secs_f64)
+        .transpose()
+        .map_err(|e| EvalError::Agent(format!("timeout: {e}")))
 }
 
 /// What `nesypr eval` was asked to do.
@@ -156,6 +181,24 @@ pub struct Meta {
     pub wall_s: f64,
     /// /proc/loadavg at the start (other builds share the machine).
     pub load_at_start: String,
+    /// Streams that ran at once (`--parallel`).
+    #[serde(default = "one")]
+    pub parallel: usize,
+    /// The run's streams' wall times, summed: its cost when streams ran in parallel.
+    #[serde(default)]
+    pub stream_s: f64,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn cpu() -> String {
+    "cpu".into()
+}
+
+fn f16() -> String {
+    "f16".into()
 }
 
 /// One stream: one order of one task set.
@@ -202,43 +245,114 @@ struct Loaded {
     task: GroundTask,
 }
 
+/// How a batch of runs shares the machine.
+#[derive(Debug, Clone, Copy)]
+pub struct Schedule {
+    /// Streams run at once, each on its own thread with its own agent (on a GPU they share
+    /// the process's CUDA context, and each thread launches on its own stream).
+    pub parallel: usize,
+    /// No stream starts once this much time has passed since the batch began; streams in
+    /// flight finish, and each run is recorded with the streams that did.
+    pub deadline: Option<Duration>,
+    /// A stream still running this long after the batch began is abandoned (not recorded),
+    /// so that the batch ends in time.
+    pub cutoff: Option<Duration>,
+}
+
+impl Default for Schedule {
+    fn default() -> Self {
+        Schedule {
+            parallel: 1,
+            deadline: None,
+            cutoff: None,
+        }
+    }
+}
+
+/// How one run of a batch ended.
+#[derive(Debug)]
+pub struct Finished {
+    /// `suite/config`, as the results folder names it.
+    pub name: String,
+    /// The recorded run; `None` when the deadline left it no stream.
+    pub result: Result<Option<RunResult>, EvalError>,
+}
+
 /// Runs the evaluation and writes its files; returns the result.
 pub fn run(opts: &EvalOptions) -> Result<RunResult, EvalError> {
-    let start = Instant::now();
-    let load_at_start = std::fs::read_to_string("/proc/loadavg")
+    run_parallel(opts, Schedule::default())
+}
+
+/// One run, its streams spread as `schedule` says.
+pub fn run_parallel(opts: &EvalOptions, schedule: Schedule) -> Result<RunResult, EvalError> {
+    let mut done = run_batch(std::slice::from_ref(opts), schedule)?;
+    match done.pop().map(|f| f.result) {
+        Some(Ok(Some(r))) => Ok(r),
+        Some(Err(e)) => Err(e),
+        _ => Err(EvalError::Agent(
+            "the deadline passed before any stream ran".into(),
+        )),
+    }
+}
+
+/// One run, ready to stream: its suite, domain, parsed tasks and the orders of each set.
+struct Prepared<'a> {
+    opts: &'a EvalOptions,
+    suite: &'static Suite,
+    domain: Domain,
+    optimal: &'a Optimal,
+    cache: HashMap<String, Loaded>,
+    sets: Vec<PreparedSet>,
+    load_at_start: String,
+}
+
+struct PreparedSet {
+    name: String,
+    /// Tasks in the whole set (before `limit`).
+    of: usize,
+    /// The task list of each order (seed = index).
+    orders: Vec<Vec<String>>,
+}
+
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
         .unwrap_or_default()
         .trim()
-        .to_string();
+        .to_string()
+}
+
+fn prepare<'a>(
+    opts: &'a EvalOptions,
+    optimal: &'a Optimal,
+    split: &VhSplit,
+) -> Result<Prepared<'a>, EvalError> {
     let suite = Suite::find(&opts.suite)?;
     if opts.drop > 0.0 && suite.mode == Loop::Closed {
         return Err(EvalError::Agent(
             "--drop applies to open-loop suites only".into(),
         ));
     }
-    let optimal = Optimal::read(Path::new(OPTIMAL_FILE))?;
     let split = match suite.mode {
-        Loop::Closed => VhSplit::read(Path::new(SPLIT_FILE))?,
-        Loop::Open => VhSplit::default(),
+        Loop::Closed => bundle_split(&opts.agent, suite, split)?,
+        Loop::Open => split.clone(),
     };
+    let split = &split;
     let dir = crate::assets::dir();
     let domain = Domain::from_file(&dir.join(suite.domain)).map_err(EvalError::pddl)?;
-    let mut agent = opts.agent.build(suite.mode)?;
-    let sets: Vec<String> = if opts.sets.is_empty() {
+    let names: Vec<String> = if opts.sets.is_empty() {
         suite.sets.iter().map(|s| s.to_string()).collect()
     } else {
         opts.sets.clone()
     };
     let orders = opts.orders.unwrap_or(suite.orders);
     let mut cache: HashMap<String, Loaded> = HashMap::new();
-    let mut ids = 0u64;
-    let mut out = Vec::new();
-    for set in &sets {
-        let all = suite.tasks(set, &optimal, &split)?;
+    let mut sets = Vec::new();
+    for name in names {
+        let all = suite.tasks(&name, optimal, split)?;
         let per = opts.limit.map_or(all.len(), |l| l.min(all.len()));
-        let bar = report::progress((orders * per) as u64, &format!("{} {set}", suite.name));
-        let mut streams = Vec::new();
+        let mut lists = Vec::with_capacity(orders);
         for seed in 0..orders as u64 {
-            let mut order = suite.order(&all, seed, &split)?;
+            let mut order = suite.order(&all, seed, split)?;
             order.truncate(per);
             for t in &order {
                 if !cache.contains_key(t) {
@@ -248,45 +362,266 @@ pub fn run(opts: &EvalOptions) -> Result<RunResult, EvalError> {
                     cache.insert(t.clone(), Loaded { problem, task });
                 }
             }
-            let mut ctx = Ctx {
-                agent: agent.as_mut(),
-                domain: &domain,
-                cache: &cache,
-                optimal: &optimal,
-                opts,
-                mode: suite.mode,
-                ids: &mut ids,
-                seed,
-            };
-            let stream = ctx.stream(&order, &bar)?;
-            streams.push(stream);
+            lists.push(order);
         }
-        bar.finish_and_clear();
-        let mut r = summarize(set, per, all.len(), streams, opts.phases);
-        // The file keeps order 0's per-task records; the other orders' metrics.
+        sets.push(PreparedSet {
+            name,
+            of: all.len(),
+            orders: lists,
+        });
+    }
+    Ok(Prepared {
+        opts,
+        suite,
+        domain,
+        optimal,
+        cache,
+        sets,
+        load_at_start: load_average(),
+    })
+}
+
+/// The VirtualHome split a run uses: the lists of the bundle's training config (the run's
+/// bundle, or for the planner the suite's default bundle) when that bundle exists, the
+/// committed `eval/splits/virtualhome.json` otherwise (no bundle: only the planner runs).
+fn bundle_split(agent: &AgentSpec, suite: &Suite, split: &VhSplit) -> Result<VhSplit, EvalError> {
+    let dir = match agent {
+        AgentSpec::Nesypr { bundle, .. } => bundle.clone(),
+        _ => Path::new("models").join(suite.bundle),
+    };
+    if !dir.join(crate::bundle::MANIFEST).is_file() {
+        return Ok(split.clone());
+    }
+    let bad = |e: &dyn std::fmt::Display| EvalError::Split(format!("{}: {e}", dir.display()));
+    let m = crate::bundle::Manifest::read(&dir).map_err(|e| bad(&e))?;
+    let config: crate::train::TrainConfig =
+        toml::from_str(&m.training.config).map_err(|e| bad(&e))?;
+    split.adopt(&config, &format!("{}'s training config", dir.display()))
+}
+
+/// One stream of a batch: run `run`, its set `set`, order `seed`.
+#[derive(Debug, Clone, Copy)]
+struct Unit {
+    run: usize,
+    set: usize,
+    seed: usize,
+}
+
+/// What the workers share about one run.
+#[derive(Default)]
+struct Progress {
+    /// `streams[set][seed]`, filled as they finish.
+    streams: Vec<Vec<Option<Stream>>>,
+    /// Units not yet finished or skipped.
+    left: usize,
+    error: Option<EvalError>,
+    /// Seconds the finished streams took, summed.
+    stream_s: f64,
+}
+
+/// Runs several evaluations as one pool of streams (every run's first order first, then
+/// every run's second, …), `schedule.parallel` at a time, and writes each run's files as
+/// soon as its last stream ends. A run that fails (its bundle is missing, say) is reported
+/// and the others go on.
+pub fn run_batch(runs: &[EvalOptions], schedule: Schedule) -> Result<Vec<Finished>, EvalError> {
+    let start = Instant::now();
+    let optimal = Optimal::read(Path::new(OPTIMAL_FILE))?;
+    let needs_split = runs
+        .iter()
+        .any(|o| Suite::find(&o.suite).is_ok_and(|s| s.mode == Loop::Closed));
+    let split = if needs_split {
+        VhSplit::read(Path::new(SPLIT_FILE))?
+    } else {
+        VhSplit::default()
+    };
+    let prepared: Vec<Result<Prepared, EvalError>> =
+        runs.iter().map(|o| prepare(o, &optimal, &split)).collect();
+    let mut units = Vec::new();
+    let deepest = prepared
+        .iter()
+        .flatten()
+        .flat_map(|p| p.sets.iter().map(|s| s.orders.len()))
+        .max()
+        .unwrap_or(0);
+    for seed in 0..deepest {
+        for (run, p) in prepared.iter().enumerate() {
+            let Ok(p) = p else { continue };
+            for (set, s) in p.sets.iter().enumerate() {
+                if seed < s.orders.len() {
+                    units.push(Unit { run, set, seed });
+                }
+            }
+        }
+    }
+    let progress: Vec<Mutex<Progress>> = prepared
+        .iter()
+        .map(|p| {
+            let mut g = Progress::default();
+            if let Ok(p) = p {
+                g.streams = p.sets.iter().map(|s| vec![None; s.orders.len()]).collect();
+                g.left = p.sets.iter().map(|s| s.orders.len()).sum();
+            }
+            Mutex::new(g)
+        })
+        .collect();
+    let total: usize = units
+        .iter()
+        .filter_map(|u| {
+            let p = prepared[u.run].as_ref().ok()?;
+            Some(p.sets[u.set].orders[u.seed].len())
+        })
+        .sum();
+    let what = match runs {
+        [one] => one.suite.clone(),
+        _ => format!("{} runs", runs.len()),
+    };
+    let bar = report::progress(total as u64, &what);
+    let next = AtomicUsize::new(0);
+    let writing = Mutex::new(());
+    let slots: Vec<Mutex<Option<Finished>>> = (0..runs.len()).map(|_| Mutex::new(None)).collect();
+    let worker = || {
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let Some(&u) = units.get(i) else { break };
+            let Ok(p) = &prepared[u.run] else { continue };
+            let late = schedule.deadline.is_some_and(|d| start.elapsed() >= d);
+            let failed = lock(&progress[u.run]).error.is_some();
+            let outcome = if late || failed {
+                None
+            } else {
+                let t0 = Instant::now();
+                let cutoff = schedule.cutoff.map(|c| start + c);
+                Some(stream_unit(p, u, &bar, cutoff).map(|s| (s, t0.elapsed().as_secs_f64())))
+            };
+            let mut g = lock(&progress[u.run]);
+            match outcome {
+                Some(Ok((s, secs))) => {
+                    g.streams[u.set][u.seed] = Some(s);
+                    g.stream_s += secs;
+                }
+                Some(Err(EvalError::Cutoff)) => {}
+                Some(Err(e)) => {
+                    if g.error.is_none() {
+                        g.error = Some(e);
+                    }
+                }
+                None => {}
+            }
+            g.left -= 1;
+            if g.left == 0 {
+                let g = std::mem::take(&mut *g);
+                let _w = lock(&writing);
+                let result = match g.error {
+                    Some(e) => Err(e),
+                    None => record(p, g.streams, g.stream_s, start, schedule),
+                };
+                *lock(&slots[u.run]) = Some(Finished {
+                    name: format!("{}/{}", p.suite.name, label(p.opts)),
+                    result,
+                });
+            }
+        }
+    };
+    std::thread::scope(|sc| {
+        for _ in 0..schedule.parallel.max(1).min(units.len().max(1)) {
+            sc.spawn(worker);
+        }
+    });
+    bar.finish_and_clear();
+    let finished = prepared
+        .into_iter()
+        .zip(slots)
+        .zip(runs)
+        .filter_map(|((p, slot), o)| match p {
+            Err(e) => Some(Finished {
+                name: format!("{}/{}", o.suite, label(o)),
+                result: Err(e),
+            }),
+            Ok(_) => slot.into_inner().unwrap_or_else(|e| e.into_inner()),
+        })
+        .collect();
+    Ok(finished)
+}
+
+/// A lock that a panicked worker left poisoned still guards plain data.
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The name a run's files take.
+fn label(opts: &EvalOptions) -> String {
+    let continual = if opts.continual { "-continual" } else { "" };
+    opts.agent.label() + &drop_suffix(opts.drop) + continual
+}
+
+/// One order of one set, from a fresh agent.
+fn stream_unit(
+    p: &Prepared,
+    u: Unit,
+    bar: &indicatif::ProgressBar,
+    cutoff: Option<Instant>,
+) -> Result<Stream, EvalError> {
+    let mut agent = p.opts.agent.build(p.suite.mode)?;
+    let mut ids = 0u64;
+    let mut ctx = Ctx {
+        agent: agent.as_mut(),
+        domain: &p.domain,
+        cache: &p.cache,
+        optimal: p.optimal,
+        opts: p.opts,
+        mode: p.suite.mode,
+        ids: &mut ids,
+        seed: u.seed as u64,
+        what: format!("{} {}", label(p.opts), p.sets[u.set].name),
+        cutoff,
+    };
+    ctx.stream(&p.sets[u.set].orders[u.seed], bar)
+}
+
+/// Summarizes a run's finished streams and writes its files.
+fn record(
+    p: &Prepared,
+    streams: Vec<Vec<Option<Stream>>>,
+    stream_s: f64,
+    start: Instant,
+    schedule: Schedule,
+) -> Result<Option<RunResult>, EvalError> {
+    let mut out = Vec::new();
+    for (set, streams) in p.sets.iter().zip(streams) {
+        let streams: Vec<Stream> = streams.into_iter().flatten().collect();
+        if streams.is_empty() {
+            continue;
+        }
+        let per = set.orders.first().map_or(0, Vec::len);
+        let mut r = summarize(&set.name, per, set.of, streams, p.opts.phases);
+        // The file keeps the first order's per-task records; the other orders' metrics.
         for s in r.streams.iter_mut().skip(1) {
             s.records.clear();
         }
         out.push(r);
     }
-    let config = opts.agent.label() + &drop_suffix(opts.drop);
+    if out.is_empty() {
+        return Ok(None);
+    }
     let result = RunResult {
         meta: Meta {
             machine: crate::train::machine(),
             commit: report::commit(),
             date: report::utc_now(),
-            command: opts.command.clone(),
+            command: p.opts.command.clone(),
             wall_s: start.elapsed().as_secs_f64(),
-            load_at_start,
+            load_at_start: p.load_at_start.clone(),
+            parallel: schedule.parallel.max(1),
+            stream_s,
         },
-        suite: suite.name.into(),
-        config,
-        mode: suite.mode,
-        options: opts.clone(),
+        suite: p.suite.name.into(),
+        config: label(p.opts),
+        mode: p.suite.mode,
+        options: p.opts.clone(),
         sets: out,
     };
-    report::write_run(&opts.out, &result)?;
-    Ok(result)
+    report::write_run(&p.opts.out, &result)?;
+    Ok(Some(result))
 }
 
 fn drop_suffix(drop: f64) -> String {
@@ -336,11 +671,18 @@ struct Ctx<'a> {
     mode: Loop,
     ids: &'a mut u64,
     seed: u64,
+    /// The progress bar's name for this stream.
+    what: String,
+    /// When the stream is abandoned (`EvalError::Cutoff`).
+    cutoff: Option<Instant>,
 }
 
 impl Ctx<'_> {
     /// One task; `feedback` off while re-evaluating.
     fn task(&mut self, name: &str, index: usize, feedback: bool) -> Result<TaskRecord, EvalError> {
+        if self.cutoff.is_some_and(|c| Instant::now() >= c) {
+            return Err(EvalError::Cutoff);
+        }
         let l = &self.cache[name];
         *self.ids += 1;
         let ep = Episode {
@@ -390,7 +732,7 @@ impl Ctx<'_> {
                 let r = self.task(t, i, true)?;
                 solved += r.score.success as usize;
                 let csr = 100.0 * solved as f64 / (records.len() + 1) as f64;
-                bar.set_message(format!("order {} CSR {csr:.1}%", self.seed));
+                bar.set_message(format!("{} order {} CSR {csr:.1}%", self.what, self.seed));
                 records.push(r);
                 bar.inc(1);
             }
@@ -431,12 +773,20 @@ pub struct AgentArgs {
     pub timeout_s: Option<f64>,
     pub threads: usize,
     pub max_plan_tokens: usize,
+    /// `cpu` or `cuda[:N]`.
+    pub device: String,
+    pub dtype: String,
 }
 
 impl AgentSpec {
     /// The agent `args` name for `suite`.
     pub fn parse(args: &AgentArgs, suite: &str) -> Result<AgentSpec, EvalError> {
         let name = args.config.as_str();
+        if name == "fast-downward" {
+            return Ok(AgentSpec::FastDownward {
+                timeout_s: args.timeout_s,
+            });
+        }
         if name == "planner" || name == "planner-optimal" {
             return Ok(AgentSpec::Planner {
                 optimal: name == "planner-optimal",
@@ -452,7 +802,7 @@ impl AgentSpec {
                     what: "configuration",
                     name: name.into(),
                     known: format!(
-                        "{}, without-book, base, planner, planner-optimal",
+                        "{}, without-book, base, planner, planner-optimal, fast-downward",
                         Ablation::NAMES.join(", ")
                     ),
                 });
@@ -470,6 +820,8 @@ impl AgentSpec {
             without_memory,
             threads: args.threads,
             max_plan_tokens: args.max_plan_tokens,
+            device: args.device.clone(),
+            dtype: args.dtype.clone(),
         })
     }
 }

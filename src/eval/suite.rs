@@ -12,7 +12,7 @@
 //!   groups in the rotation `s mod 4` (each group once in each position over 4 orders),
 //!   the tasks of each group shuffled with seed `s`.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::EvalError;
 use super::optimal::Optimal;
 use crate::memory::weights::Rng;
-use crate::train::problem_files;
+use crate::train::{TrainConfig, problem_files};
 
 /// How the agent meets a task.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -88,6 +88,11 @@ const fn virtualhome(name: &'static str, grouping: Grouping) -> Suite {
     }
 }
 
+/// The open-loop task set of the planner comparison's hardest problems: the
+/// `HARDEST_TASKS` test problems with the longest optimal plans (not in the default sets).
+pub const HARDEST: &str = "hardest";
+pub const HARDEST_TASKS: usize = 20;
+
 /// VirtualHome's domain file and problem folder, relative to the asset folder.
 pub const VH_DOMAIN: &str = "virtualhome/virtualhome.pddl";
 pub const VH_PROBLEMS: &str = "virtualhome/problem_pddl";
@@ -116,12 +121,25 @@ impl Suite {
         optimal: &Optimal,
         split: &VhSplit,
     ) -> Result<Vec<String>, EvalError> {
-        if !self.sets.contains(&set) {
+        let hardest = set == HARDEST && self.mode == Loop::Open;
+        if !self.sets.contains(&set) && !hardest {
+            let extra = if self.mode == Loop::Open {
+                format!(", {HARDEST}")
+            } else {
+                String::new()
+            };
             return Err(EvalError::Unknown {
                 what: "task set",
                 name: set.into(),
-                known: self.sets.join(", "),
+                known: self.sets.join(", ") + &extra,
             });
+        }
+        if hardest {
+            let mut test = self.tasks("test", optimal, split)?;
+            // Longest optimal plan first; name order among equals (a stable sort).
+            test.sort_by_key(|t| std::cmp::Reverse(optimal.length(t).ok().flatten()));
+            test.truncate(HARDEST_TASKS);
+            return Ok(test);
         }
         if self.grouping.is_some() {
             return Ok(match set {
@@ -400,6 +418,53 @@ impl VhSplit {
             path: path.into(),
             msg: e.to_string(),
         })
+    }
+
+    /// This split with the train / seen / unseen lists of a VirtualHome training config (a
+    /// bundle must be evaluated on the split it was trained on): train = the domain's
+    /// `problems`, seen and unseen = its named `splits`. Unsolvable and trivial problems
+    /// stay out of every set, as in [`VhSplit::derive`]; the groupings are kept.
+    pub fn adopt(&self, config: &TrainConfig, source: &str) -> Result<VhSplit, EvalError> {
+        let d = config
+            .domains
+            .iter()
+            .find(|d| d.domain == VH_DOMAIN)
+            .ok_or_else(|| EvalError::Split(format!("{source} trains no {VH_DOMAIN}")))?;
+        let skip: BTreeSet<&String> = self.unsolvable.iter().chain(&self.trivial).collect();
+        let list = |folder: &str, names: &[String]| -> Vec<String> {
+            names
+                .iter()
+                .map(|n| format!("{folder}/{n}"))
+                .filter(|p| !skip.contains(p))
+                .collect()
+        };
+        let named = |name: &str| {
+            d.splits
+                .get(name)
+                .map(|v| list(&d.test, v))
+                .ok_or_else(|| EvalError::Split(format!("{source} has no split `{name}`")))
+        };
+        let mut s = VhSplit {
+            rule: format!(
+                "the lists of {source} (train: problems; seen, unseen: splits), unsolvable and \
+                 trivial (empty goal) problems left out"
+            ),
+            train: list(&d.train, &d.problems),
+            seen: named("seen")?,
+            unseen: named("unseen")?,
+            ..self.clone()
+        };
+        let types: BTreeSet<&str> = s.unseen.iter().map(|p| task_type(p)).collect();
+        s.unseen_types = types.into_iter().map(String::from).collect();
+        let used: BTreeSet<&String> = s.train.iter().chain(&s.seen).chain(&s.unseen).collect();
+        let all = self.train.iter().chain(&self.seen).chain(&self.unseen);
+        s.left_out = all
+            .chain(&self.left_out)
+            .filter(|p| !used.contains(p))
+            .cloned()
+            .collect();
+        s.left_out.sort();
+        Ok(s)
     }
 
     pub fn groups(&self, g: Grouping) -> &[(String, Vec<String>)] {
