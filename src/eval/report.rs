@@ -379,7 +379,7 @@ pub fn summary(out: &Path) -> Result<(), EvalError> {
                 );
             }
         }
-        s.push_str(&missing(suite, &mine));
+        s.push_str(&missing(&suite, &mine));
         let shown = |p: &&PaperRow| {
             p.suite.as_deref() == Some(suite.name)
                 && (SHOWN.contains(&p.method.as_str()) || p.table.contains("tab:ana:abl"))
