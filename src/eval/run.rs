@@ -499,13 +499,11 @@ pub fn run_batch(runs: &[EvalOptions], schedule: Schedule) -> Result<Vec<Finishe
                     g.streams[u.set][u.seed] = Some(s);
                     g.stream_s += secs;
                 }
-                Some(Err(EvalError::Cutoff)) => {}
+                Some(Err(EvalError::Cutoff)) | None => {}
                 Some(Err(e)) => {
-                    if g.error.is_none() {
-                        g.error = Some(e);
-                    }
+                    // The run's first error is the one reported.
+                    g.error.get_or_insert(e);
                 }
-                None => {}
             }
             g.left -= 1;
             if g.left == 0 {
