@@ -422,8 +422,21 @@ fn the_virtualhome_bundle_split_replaces_the_committed_one() {
     let (cfg, _) = TrainConfig::read(Path::new("models/virtualhome.toml")).unwrap();
     let committed = VhSplit::read(Path::new(SPLIT_FILE)).unwrap();
     let s = committed.adopt(&cfg, "models/virtualhome.toml").unwrap();
-    // models/virtualhome.toml's 77 / 112 / 52, less its trivial (empty-goal) problems.
-    assert_eq!((s.train.len(), s.seen.len(), s.unseen.len()), (68, 99, 52));
+    // models/virtualhome.toml holds the committed split (tools/vh-split copies it: 77 / 112 /
+    // 52, empty-goal problems already left out), so adopting it changes nothing.
+    assert_eq!((s.train.len(), s.seen.len(), s.unseen.len()), (77, 112, 52));
+    let sorted = |v: &[String]| {
+        let mut v = v.to_vec();
+        v.sort();
+        v
+    };
+    for (got, want) in [
+        (&s.train, &committed.train),
+        (&s.seen, &committed.seen),
+        (&s.unseen, &committed.unseen),
+    ] {
+        assert_eq!(sorted(got), sorted(want));
+    }
     let gone: Vec<&String> = committed
         .trivial
         .iter()
