@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use nesypr::model::generate::{Stop, generate, prefill};
+use nesypr::model::generate::{Stop, prefill, timed_generate};
 use nesypr::model::gguf::GgufFile;
 use nesypr::model::kv_cache::KvCache;
 use nesypr::model::llama::{Model, Row};
@@ -179,23 +179,9 @@ fn main() -> Result<()> {
         best_prefill = best_prefill.min(t0.elapsed().as_secs_f64());
         cache.clear();
         // Decode time: generation minus its own prefill (measured inside the same call).
-        let mut prefilled = None;
-        let t1 = Instant::now();
-        let g = generate(
-            &model,
-            &mut scratch,
-            &mut cache,
-            &ids,
-            &stop,
-            &mut (),
-            &mut |_, _| {
-                prefilled.get_or_insert_with(Instant::now);
-            },
-        )?;
-        let end = Instant::now();
-        let p = prefilled.unwrap_or(t1);
+        let (g, _, decode) = timed_generate(&model, &mut scratch, &mut cache, &ids, &stop)?;
         // n tokens need n - 1 decode steps after the prefill gave the first.
-        best_decode = best_decode.min((end - p).as_secs_f64() / (g.tokens.len().max(2) - 1) as f64);
+        best_decode = best_decode.min(decode.as_secs_f64() / (g.tokens.len().max(2) - 1) as f64);
         out = g.tokens;
     }
     println!(

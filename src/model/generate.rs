@@ -159,26 +159,32 @@ pub fn complete(
         max_tokens,
         tokens: tokenizer.control_tokens().to_vec(),
     };
-    let start = Instant::now();
-    let mut prefilled = None;
-    let generation = generate(
-        model,
-        &mut scratch,
-        &mut cache,
-        &ids,
-        &stop,
-        &mut (),
-        &mut |_, _| {
-            prefilled.get_or_insert_with(Instant::now);
-        },
-    )?;
-    let end = Instant::now();
-    let prefilled = prefilled.unwrap_or(end);
+    let (generation, prefill, decode) =
+        timed_generate(model, &mut scratch, &mut cache, &ids, &stop)?;
     Ok(Completion {
         text: tokenizer.decode(&generation.tokens)?,
         prompt_tokens: ids.len(),
         generation,
-        prefill: prefilled - start,
-        decode: end - prefilled,
+        prefill,
+        decode,
     })
+}
+
+/// [`generate`] with no hooks, timed: the prefill (until the first choice) and the decode
+/// (from there to the end), measured inside the one call.
+pub fn timed_generate(
+    model: &Model,
+    scratch: &mut Scratch,
+    cache: &mut KvCache,
+    prompt: &[u32],
+    stop: &Stop,
+) -> Result<(Generation, Duration, Duration), ModelError> {
+    let start = Instant::now();
+    let mut prefilled = None;
+    let generation = generate(model, scratch, cache, prompt, stop, &mut (), &mut |_, _| {
+        prefilled.get_or_insert_with(Instant::now);
+    })?;
+    let end = Instant::now();
+    let prefilled = prefilled.unwrap_or(end);
+    Ok((generation, prefilled - start, end - prefilled))
 }
