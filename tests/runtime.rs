@@ -16,6 +16,11 @@ fn bundle() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minecraft")
 }
 
+/// The banks of a memory bundle's runtime.
+fn banks(rt: &Runtime) -> &Banks {
+    rt.banks().expect("a memory bundle has banks")
+}
+
 fn minecraft(i: usize) -> (Domain, Problem) {
     let dir = nesypr::assets::dir();
     let d = Domain::from_file(&dir.join("pddlgym/minecraft.pddl")).expect("domain");
@@ -43,7 +48,7 @@ fn plan_feedback_and_a_reopened_bank_file() {
     let file = dir.path().join("minecraft.bank");
     let (d, p0) = minecraft(0);
     let mut rt = Runtime::open(&bundle(), options(&file)).expect("runtime");
-    assert!(rt.banks().is_empty());
+    assert!(banks(&rt).is_empty());
 
     let out = rt.plan(7, &d, &p0).expect("plan");
     assert!(out.tokens_out > 0 && out.tokens_out <= 20, "{out}");
@@ -70,17 +75,17 @@ fn plan_feedback_and_a_reopened_bank_file() {
     let report = rt.feedback(7, false).expect("feedback");
     assert_eq!(report.seq, 1);
     assert!(report.stored > 0);
-    let layers = rt.banks().shape().layers;
+    let layers = banks(&rt).shape().layers;
     let minus: Vec<Vec<Vec<u8>>> = (0..layers)
         .map(|l| {
-            rt.banks()
+            banks(&rt)
                 .entries(l, Polarity::Minus)
                 .map(<[u8]>::to_vec)
                 .collect()
         })
         .collect();
     assert_eq!(minus.iter().map(Vec::len).sum::<usize>(), report.stored);
-    assert!((0..layers).all(|l| rt.banks().len(l, Polarity::Plus) == 0));
+    assert!((0..layers).all(|l| banks(&rt).len(l, Polarity::Plus) == 0));
     let again = rt.feedback(7, false).unwrap_err();
     assert!(
         matches!(again, RuntimeError::UnknownTask { task: 7, .. }),
@@ -122,14 +127,13 @@ fn plan_feedback_and_a_reopened_bank_file() {
     // matches entries that differ from its own R, so its two branches run.
     let mut rt = Runtime::open(&bundle(), options(&file)).expect("reopen");
     for (l, entries) in minus.iter().enumerate() {
-        let now: Vec<Vec<u8>> = rt
-            .banks()
+        let now: Vec<Vec<u8>> = banks(&rt)
             .entries(l, Polarity::Minus)
             .map(<[u8]>::to_vec)
             .collect();
         assert_eq!(&now, entries, "layer {l}");
     }
-    assert_eq!(rt.banks().seq(), 1);
+    assert_eq!(banks(&rt).seq(), 1);
     let (_, p1) = minecraft(1);
     let out = rt.plan(11, &d, &p1).expect("plan");
     let (matched_plus, matched_minus) = out.matched;
@@ -139,7 +143,7 @@ fn plan_feedback_and_a_reopened_bank_file() {
     assert_eq!(report.seq, 2);
     assert!(
         (0..layers)
-            .map(|l| rt.banks().len(l, Polarity::Plus))
+            .map(|l| banks(&rt).len(l, Polarity::Plus))
             .sum::<usize>()
             > 0
     );

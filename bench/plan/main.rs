@@ -106,8 +106,9 @@ fn main() -> Result<()> {
         solved += usize::from(o.success());
         cp.feedback(i as u64, o.success())?;
     }
-    let layers = cp.banks().shape().layers;
-    let count = |pol| (0..layers).map(|l| cp.banks().len(l, pol)).sum::<usize>();
+    let banks = cp.banks().context("a memory bundle has banks")?;
+    let layers = banks.shape().layers;
+    let count = |pol| (0..layers).map(|l| banks.len(l, pol)).sum::<usize>();
     println!(
         "Banks after {train} train problems ({solved} solved): {} entries in M+, {} in M- \
          (all layers); constraint {constrain:?}, at most {max_tokens} plan tokens, {threads} threads.",

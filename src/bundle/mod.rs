@@ -1,10 +1,10 @@
 //! A model bundle: what `nesypr train` produces and the runtime loads. A folder with
 //! `manifest.toml` (the base GGUF and its sha256, the architecture, the memory layers and
-//! sizes, the prompt-format version, the training data and settings, the metrics
-//! measured) and `memory.safetensors` (the memory modules and the procedure-book, f16,
+//! sizes — for the memory-less baseline `kind = "adapter"` and its rank —, the
+//! prompt-format version, the training data and settings, the metrics measured) and
+//! `memory.safetensors` (the memory modules and the procedure-book, or the adapter, f16,
 //! memory-mapped at load). Its fingerprint, a sha256 over the base model's hash, the
 //! prompt format and the memory file, is what procedure banks are tied to.
-
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -263,7 +263,7 @@ impl Bundle {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::memory::tests::{tiny_cfg, tiny_gguf};
+    use crate::memory::tests::{tiny_adapter_cfg, tiny_cfg, tiny_gguf};
     use crate::memory::weights::init;
 
     fn manifest(gguf: &Path) -> Manifest {
@@ -298,6 +298,32 @@ mod tests {
         assert_eq!(path, gguf);
         assert_eq!(b.manifest, saved);
         assert_eq!(b.weights.tensors(), w.tensors());
+    }
+
+    #[test]
+    fn an_adapter_bundle_records_its_kind() {
+        let dir = tempfile::tempdir().unwrap();
+        let gguf = dir.path().join("tiny.gguf");
+        tiny_gguf(&gguf, 1);
+        let cfg = tiny_adapter_cfg();
+        let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 3)).unwrap();
+        let out = dir.path().join("bundle");
+        save(&out, manifest(&gguf), &w).unwrap();
+        let text = std::fs::read_to_string(out.join(MANIFEST)).unwrap();
+        assert!(text.contains("kind = \"adapter\""), "{text}");
+        assert!(text.contains("adapter_rank = 12"), "{text}");
+        let (b, _) = Bundle::open(&out, None).unwrap();
+        assert!(b.manifest.memory.is_adapter());
+        assert_eq!(b.weights.tensors(), w.tensors());
+        // A memory bundle's manifest does not name a kind (older bundles read unchanged).
+        let m = dir.path().join("memory");
+        let w = MemoryWeights::from_tensors(tiny_cfg(), &init(&tiny_cfg(), 3)).unwrap();
+        save(&m, manifest(&gguf), &w).unwrap();
+        let text = std::fs::read_to_string(m.join(MANIFEST)).unwrap();
+        assert!(
+            !text.contains("kind") && !text.contains("adapter_rank"),
+            "{text}"
+        );
     }
 
     #[test]

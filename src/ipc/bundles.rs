@@ -51,7 +51,7 @@ impl Bundles {
             let rt = Runtime::open(dir, opts).map_err(|e| err(&e))?;
             info!(
                 bundle = %dir.display(),
-                bank_seq = rt.banks().seq(),
+                bank_seq = rt.banks().map_or(0, |b| b.seq()),
                 "bundle ready"
             );
             for d in &train.domains {

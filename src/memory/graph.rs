@@ -589,7 +589,12 @@ impl MemoryVars {
             let t = Tensor::from_vec(values.clone(), shape.as_slice(), dev)?.to_dtype(dtype)?;
             vars.push((name.clone(), Var::from_tensor(&t)?));
         }
-        let book = book.ok_or_else(|| MemoryError::Config("no procedure-book tensor".into()))?;
+        // An adapter has no book.
+        let book = match book {
+            Some(b) => b,
+            None if cfg.is_adapter() => Vec::new(),
+            None => return Err(MemoryError::Config("no procedure-book tensor".into())),
+        };
         let index = vars
             .iter()
             .enumerate()
@@ -627,12 +632,24 @@ impl MemoryVars {
         }
     }
 
-    /// Every tensor, the book included, as f32 values.
+    /// Adapter layer `i`'s parameters.
+    fn adapter(&self, i: usize) -> AdapterParams<'_> {
+        AdapterParams {
+            w_d: self.v(i, "w_d"),
+            b_d: self.v(i, "b_d"),
+            w_o: self.v(i, "w_o"),
+        }
+    }
+
+    /// Every tensor, the book included (a memory's), as f32 values.
     pub fn tensors(&self) -> Result<NamedTensors, MemoryError> {
         let mut out = Vec::new();
         for (n, v) in &self.vars {
             let t = v.as_tensor().to_dtype(DType::F32)?;
             out.push((n.clone(), t.dims().to_vec(), t.flatten_all()?.to_vec1()?));
+        }
+        if self.cfg.is_adapter() {
+            return Ok(out);
         }
         out.push((
             "book".into(),
@@ -693,6 +710,10 @@ pub fn forward(
             x = top.block(b, &x, &pos, Some((k, v)))?.0;
         }
         let Some(i) = cfg.slot_of(b) else { continue };
+        if cfg.is_adapter() {
+            x = read_adapter(&mem.adapter(i), &x)?;
+            continue;
+        }
         let params = mem.layer(i);
         let m = write_memory(&params, &batch.prompt[i], a, Some(&batch.write_mask))?;
         // R = VQ(M), chunk by chunk.
@@ -859,6 +880,23 @@ pub(crate) fn read_memory(
     let e = pr.broadcast_matmul(m)?;
     let go = sigmoid(&e.broadcast_mul(p.g_o)?.broadcast_add(p.b_o)?)?;
     let h = (&e + (go * pr.matmul(r)?)?)?;
+    Ok((x + h.broadcast_matmul(p.w_o)?)?)
+}
+
+/// One adapter layer's parameters as tensors: `w_d` (D × r), `b_d` (r), `w_o` (r × D).
+pub(crate) struct AdapterParams<'a> {
+    pub w_d: &'a Tensor,
+    pub b_d: &'a Tensor,
+    pub w_o: &'a Tensor,
+}
+
+/// The memory-less baseline's adapter on the reading rows `x` (P × D or B × P × D):
+/// x + gelu(n(x)W_d + b_d)W_o (the twin of [`AdapterHook`](super::AdapterHook)).
+pub(crate) fn read_adapter(p: &AdapterParams<'_>, x: &Tensor) -> Result<Tensor, MemoryError> {
+    let h = norm(x)?
+        .broadcast_matmul(p.w_d)?
+        .broadcast_add(p.b_d)?
+        .gelu()?;
     Ok((x + h.broadcast_matmul(p.w_o)?)?)
 }
 

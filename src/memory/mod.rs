@@ -8,7 +8,12 @@
 //! search and the EMA update of C, `hook` the allocation-free inference path on the
 //! backbone's [`BlockHook`](crate::model::llama::BlockHook), `graph` the same
 //! equations as a candle autograd graph for training.
+//!
+//! A module of [`Kind::Adapter`] is the memory-less baseline in the same places: a
+//! residual bottleneck adapter on the reading rows (`adapter`, docs/memory.md), with no
+//! working memory, slots, procedure-book or VQ.
 
+pub mod adapter;
 pub mod graph;
 pub mod hook;
 pub mod vq;
@@ -17,6 +22,7 @@ pub mod weights;
 #[cfg(test)]
 pub(crate) mod tests;
 
+pub use adapter::AdapterHook;
 pub use hook::MemoryHook;
 pub use weights::MemoryWeights;
 
@@ -27,6 +33,29 @@ pub type NamedTensors = Vec<(String, Vec<usize>, Vec<f32>)>;
 
 /// Epsilon of the weightless RMS normalization the memory module applies to its inputs.
 pub const NORM_EPS: f32 = 1e-6;
+
+/// What a bundle's module is: the NeSyPr memory, or the memory-less baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// Working memory, procedure-book and VQ (the method).
+    #[default]
+    Memory,
+    /// A residual adapter on the reading rows: the memory-less fine-tuned baseline.
+    Adapter,
+}
+
+impl Kind {
+    /// Whether this is the default kind (left out of manifests, so that bundles written
+    /// before the adapter existed read and write unchanged).
+    pub fn is_memory(&self) -> bool {
+        *self == Kind::Memory
+    }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
 
 /// The shape of a memory module: which blocks carry it and its sizes.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -43,6 +72,12 @@ pub struct MemoryConfig {
     pub unit_dim: usize,
     /// Width a of the slot/token attention keys and queries.
     pub key_dim: usize,
+    /// Memory or adapter; an adapter has no slots, units, unit_dim or key_dim (all 0).
+    #[serde(default, skip_serializing_if = "Kind::is_memory")]
+    pub kind: Kind,
+    /// Bottleneck width r of an adapter (0 for the memory).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub adapter_rank: usize,
 }
 
 /// A memory configuration that cannot work.
@@ -59,9 +94,23 @@ pub enum MemoryError {
 }
 
 impl MemoryConfig {
-    /// Chunks per slot, q = D/d.
+    /// Chunks per slot, q = D/d (0 for an adapter).
     pub fn chunks(&self) -> usize {
-        self.hidden / self.unit_dim
+        self.hidden.checked_div(self.unit_dim).unwrap_or(0)
+    }
+
+    /// Whether this is the memory-less adapter.
+    pub fn is_adapter(&self) -> bool {
+        self.kind == Kind::Adapter
+    }
+
+    /// Trainable parameters per layer (the book, shared by all layers, not counted).
+    pub fn parameters_per_layer(&self) -> usize {
+        self.tensors()
+            .iter()
+            .filter(|(name, _)| name.starts_with("mem.0."))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
     }
 
     /// Checks the config against a base model of `blocks` decoder blocks.
@@ -75,6 +124,20 @@ impl MemoryConfig {
         }
         if let Some(&l) = self.layers.last().filter(|&&l| l >= blocks) {
             return bad(format!("layer {l} but the base model has {blocks} blocks"));
+        }
+        if self.is_adapter() {
+            if self.adapter_rank == 0 {
+                return bad("an adapter needs adapter_rank > 0".into());
+            }
+            if self.slots + self.units + self.unit_dim + self.key_dim > 0 {
+                return bad(
+                    "an adapter has no slots, units, unit_dim or key_dim (leave them out)".into(),
+                );
+            }
+            return Ok(());
+        }
+        if self.adapter_rank != 0 {
+            return bad("adapter_rank is a setting of kind = \"adapter\"".into());
         }
         if self.slots == 0 || self.key_dim == 0 || self.unit_dim == 0 {
             return bad("slots, key_dim and unit_dim must be positive".into());
@@ -96,10 +159,19 @@ impl MemoryConfig {
         self.layers.iter().position(|&l| l == block)
     }
 
-    /// Names and shapes of every tensor of a memory module, in a fixed order.
+    /// Names and shapes of every tensor of a memory module, in a fixed order (per layer,
+    /// then the book; an adapter has no book).
     pub fn tensors(&self) -> Vec<(String, Vec<usize>)> {
-        let (d, a, s) = (self.hidden, self.key_dim, self.slots);
+        let (d, a, s, r) = (self.hidden, self.key_dim, self.slots, self.adapter_rank);
         let mut out = Vec::new();
+        if self.is_adapter() {
+            for i in 0..self.layers.len() {
+                for (name, shape) in [("w_d", vec![d, r]), ("b_d", vec![r]), ("w_o", vec![r, d])] {
+                    out.push((format!("mem.{i}.{name}"), shape));
+                }
+            }
+            return out;
+        }
         for i in 0..self.layers.len() {
             for (name, shape) in [
                 ("slots", vec![s, d]),
@@ -198,6 +270,8 @@ mod unit_tests {
             units: 256,
             unit_dim: 32,
             key_dim: 64,
+            kind: Kind::Memory,
+            adapter_rank: 0,
         }
     }
 
@@ -215,6 +289,43 @@ mod unit_tests {
         let mut c = cfg();
         c.units = 300;
         assert!(c.check(30).is_err());
+        // An adapter: a rank, and none of the memory's sizes.
+        let adapter = MemoryConfig {
+            slots: 0,
+            units: 0,
+            unit_dim: 0,
+            key_dim: 0,
+            kind: Kind::Adapter,
+            adapter_rank: 997,
+            ..cfg()
+        };
+        assert!(adapter.check(30).is_ok());
+        assert_eq!(adapter.chunks(), 0);
+        let (mut no_rank, mut slots, mut ranked) = (adapter.clone(), adapter.clone(), cfg());
+        no_rank.adapter_rank = 0;
+        slots.slots = 8;
+        ranked.adapter_rank = 8;
+        assert!(no_rank.check(30).is_err());
+        assert!(slots.check(30).is_err());
+        assert!(ranked.check(30).is_err());
+    }
+
+    #[test]
+    fn the_adapter_has_about_the_memorys_parameters() {
+        // SmolLM2-135M (D = 576), the configs' S = 8, a = 64: the memory has 1 149 120
+        // parameters a layer; the adapter of rank 997 has 2·576·997 + 997 = 1 149 541.
+        let adapter = MemoryConfig {
+            slots: 0,
+            units: 0,
+            unit_dim: 0,
+            key_dim: 0,
+            kind: Kind::Adapter,
+            adapter_rank: 997,
+            ..cfg()
+        };
+        assert_eq!(cfg().parameters_per_layer(), 1_149_120);
+        assert_eq!(adapter.parameters_per_layer(), 1_149_541);
+        assert!(adapter.tensors().iter().all(|(n, _)| n != "book"));
     }
 
     #[test]

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 
 use super::graph::{self, FrozenTop, MemoryVars, Vq};
 use super::weights::{Rng, init};
-use super::{MemoryConfig, MemoryHook, MemoryWeights, NamedTensors};
+use super::{AdapterHook, MemoryConfig, MemoryHook, MemoryWeights, NamedTensors};
 use crate::model::generate::prefill;
 use crate::model::gguf::GgufFile;
 use crate::model::kv_cache::KvCache;
@@ -82,6 +82,21 @@ pub(crate) fn tiny_cfg() -> MemoryConfig {
         units: 16,
         unit_dim: 8,
         key_dim: 8,
+        kind: crate::memory::Kind::Memory,
+        adapter_rank: 0,
+    }
+}
+
+/// The tiny model's adapter at the same layers.
+pub(crate) fn tiny_adapter_cfg() -> MemoryConfig {
+    MemoryConfig {
+        slots: 0,
+        units: 0,
+        unit_dim: 0,
+        key_dim: 0,
+        kind: crate::memory::Kind::Adapter,
+        adapter_rank: 12,
+        ..tiny_cfg()
     }
 }
 
@@ -306,12 +321,23 @@ fn each_sequence_reads_its_own_procedure_over_one_working_memory() {
 
 #[test]
 fn gradients_match_finite_differences() {
+    check_gradients(&tiny_cfg());
+}
+
+#[test]
+fn adapter_gradients_match_finite_differences() {
+    check_gradients(&tiny_adapter_cfg());
+}
+
+/// The graph's gradients (f64, R held constant) of live weights of `cfg` against central
+/// differences, at four random entries of every parameter.
+fn check_gradients(cfg: &MemoryConfig) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("tiny.gguf");
     let t = tiny_gguf(&path, 8);
     let g = GgufFile::open(&path).unwrap();
     let model = Model::load(&g, 1).unwrap();
-    let cfg = tiny_cfg();
+    let cfg = cfg.clone();
     let tensors = live_weights(&cfg, 4);
     let (tokens, w_len) = example();
     let mut scratch = model.scratch(16, 1);
@@ -460,4 +486,71 @@ fn the_graph_extracts_what_the_backbone_extracts() {
     let top = FrozenTop::from_tensors(model.config(), 1, &t, DType::F32, cpu).unwrap();
     assert!(top.extract(&cfg, &[ex(&a, wa)]).is_err());
     assert!(full.extract(&cfg, &[ex(&a[..7], 6)]).is_err());
+}
+
+#[test]
+fn the_adapter_is_the_identity_at_initialization() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    tiny_gguf(&path, 3);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_adapter_cfg();
+    cfg.check(model.config().layers).unwrap();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 11)).unwrap();
+    let (tokens, w_len) = example();
+    let base = plan_logits(&model, &tokens, 0, w_len, &mut ());
+    let mut hook = AdapterHook::new(&w).unwrap();
+    hook.begin(w_len);
+    assert_eq!(base, plan_logits(&model, &tokens, 0, w_len, &mut hook));
+    // Live weights change them; a memory module's weights are refused.
+    let live = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 11)).unwrap();
+    let mut hook = AdapterHook::new(&live).unwrap();
+    hook.begin(w_len);
+    assert_ne!(base, plan_logits(&model, &tokens, 0, w_len, &mut hook));
+    let mem = MemoryWeights::from_tensors(tiny_cfg(), &init(&tiny_cfg(), 1)).unwrap();
+    assert!(AdapterHook::new(&mem).is_err());
+}
+
+#[test]
+fn adapter_hook_matches_the_training_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    let t = tiny_gguf(&path, 5);
+    let g = GgufFile::open(&path).unwrap();
+    let model = Model::load(&g, 1).unwrap();
+    let cfg = tiny_adapter_cfg();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 21)).unwrap();
+    let (tokens, w_len) = example();
+    // With a shared prefix of 4 tokens: prompt rows are never adapted, so the prefix
+    // computed without the hook changes nothing.
+    for from in [0, 4] {
+        let mut hook = AdapterHook::new(&w).unwrap();
+        hook.begin(w_len);
+        let got = plan_logits(&model, &tokens, from, w_len, &mut hook);
+        let base = plan_logits(&model, &tokens, from, w_len, &mut ());
+        let mut scratch = model.scratch(16, 1);
+        let f = graph::extract(&model, &mut scratch, &cfg, None, &tokens, w_len).unwrap();
+        let cpu = &Device::Cpu;
+        let top = FrozenTop::from_tensors(model.config(), cfg.layers[0] + 1, &t, DType::F32, cpu)
+            .unwrap();
+        let vars = MemoryVars::new(cfg.clone(), &w.tensors(), DType::F32, cpu).unwrap();
+        let batch = graph::Batch::from_features(&top, &[&f]).unwrap();
+        let (losses, logits) = graph::forward(&top, &vars, &batch, Vq::StraightThrough).unwrap();
+        assert!(losses.written.is_empty());
+        assert_eq!(losses.vq.to_scalar::<f32>().unwrap(), 0.0);
+        let want: Vec<Vec<f32>> = logits.squeeze(0).unwrap().to_vec2().unwrap();
+        let (mut err, mut effect) = (0f32, 0f32);
+        for ((a, b), z) in got.iter().zip(&want).zip(&base) {
+            for ((x, y), z) in a.iter().zip(b).zip(z) {
+                err = err.max((x - y).abs());
+                effect = effect.max((x - z).abs());
+            }
+        }
+        assert!(effect > 0.5, "adapter effect {effect}");
+        assert!(
+            err < 0.05 * effect,
+            "graph vs hook: {err} (effect {effect})"
+        );
+    }
 }

@@ -48,7 +48,7 @@ impl Ema {
     pub fn new(book: &[f32], d: usize, decay: f32, dead_below: f32) -> Self {
         Self {
             decay,
-            counts: vec![1.0; book.len() / d],
+            counts: vec![1.0; book.len().checked_div(d).unwrap_or(0)],
             sums: book.to_vec(),
             dead_below,
         }

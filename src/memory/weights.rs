@@ -56,7 +56,8 @@ impl Rng {
 }
 
 /// The initial values of every tensor of `cfg` (in [`MemoryConfig::tensors`] order).
-/// Output projections `w_o` and the read gate are zero, so the read adds exactly zero.
+/// Output projections `w_o` and the read gate are zero, so the read adds exactly zero
+/// (an adapter's `w_o` too; its `w_d` is random, its bias `b_d` zero).
 pub fn init(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
     let mut rng = Rng::new(seed);
     let std_in = 1.0 / (cfg.hidden as f32).sqrt();
@@ -67,29 +68,13 @@ pub fn init(cfg: &MemoryConfig, seed: u64) -> NamedTensors {
             let kind = name.rsplit('.').next().unwrap_or("");
             let scale = match kind {
                 "slots" | "book" => 1.0,
-                "w_qw" | "w_kw" | "w_vw" | "w_up" | "w_qr" | "w_kr" => std_in,
+                "w_qw" | "w_kw" | "w_vw" | "w_up" | "w_qr" | "w_kr" | "w_d" => std_in,
                 _ => 0.0,
             };
             let data = (0..n).map(|_| rng.normal() * scale).collect();
             (name, shape, data)
         })
         .collect()
-}
-
-/// Where one memory layer's tensors lie in the f32 data.
-#[derive(Debug, Clone)]
-struct LayerRanges {
-    slots: Range<usize>,
-    w_qw: Range<usize>,
-    w_kw: Range<usize>,
-    w_vw: Range<usize>,
-    w_up: Range<usize>,
-    b_up: Range<usize>,
-    w_qr: Range<usize>,
-    w_kr: Range<usize>,
-    g_o: Range<usize>,
-    b_o: Range<usize>,
-    w_o: Range<usize>,
 }
 
 /// One memory layer's parameters, borrowed (matrices row-major, `in × out`).
@@ -108,6 +93,14 @@ pub struct Layer<'a> {
     pub w_o: &'a [f16],
 }
 
+/// One adapter layer's parameters, borrowed: `w_d` (D × r), `b_d` (r), `w_o` (r × D).
+#[derive(Debug, Clone, Copy)]
+pub struct AdapterLayer<'a> {
+    pub w_d: &'a [f16],
+    pub b_d: &'a [f16],
+    pub w_o: &'a [f16],
+}
+
 enum Data {
     /// A safetensors file; the f16 data starts at byte `start`.
     Mapped {
@@ -121,8 +114,8 @@ enum Data {
 pub struct MemoryWeights {
     cfg: MemoryConfig,
     data: Data,
-    layers: Vec<LayerRanges>,
-    book: Range<usize>,
+    /// Where each tensor of [`MemoryConfig::tensors`] lies in the data, in that order.
+    ranges: Vec<Range<usize>>,
 }
 
 impl MemoryWeights {
@@ -189,7 +182,7 @@ impl MemoryWeights {
         at: &HashMap<String, (Vec<usize>, Range<usize>)>,
         file: &str,
     ) -> Result<Self, MemoryError> {
-        let mut ranges = HashMap::new();
+        let mut ranges = Vec::new();
         for (name, shape) in cfg.tensors() {
             let Some((have, r)) = at.get(&name) else {
                 return Err(MemoryError::Weights {
@@ -203,34 +196,9 @@ impl MemoryWeights {
                     msg: format!("tensor {name} has shape {have:?}, the config wants {shape:?}"),
                 });
             }
-            ranges.insert(name, r.clone());
+            ranges.push(r.clone());
         }
-        let get = |n: String| ranges[&n].clone();
-        let layers = (0..cfg.layers.len())
-            .map(|i| {
-                let g = |s: &str| get(format!("mem.{i}.{s}"));
-                LayerRanges {
-                    slots: g("slots"),
-                    w_qw: g("w_qw"),
-                    w_kw: g("w_kw"),
-                    w_vw: g("w_vw"),
-                    w_up: g("w_up"),
-                    b_up: g("b_up"),
-                    w_qr: g("w_qr"),
-                    w_kr: g("w_kr"),
-                    g_o: g("g_o"),
-                    b_o: g("b_o"),
-                    w_o: g("w_o"),
-                }
-            })
-            .collect();
-        let book = get("book".into());
-        Ok(Self {
-            cfg,
-            data,
-            layers,
-            book,
-        })
+        Ok(Self { cfg, data, ranges })
     }
 
     pub fn config(&self) -> &MemoryConfig {
@@ -250,27 +218,58 @@ impl MemoryWeights {
         }
     }
 
-    /// Memory layer `i` (an index into `config().layers`).
+    /// The tensors of layer `i`, `N` of them a layer, in [`MemoryConfig::tensors`] order.
+    fn layer_tensors<const N: usize>(&self, i: usize) -> [&[f16]; N] {
+        let f = self.floats();
+        std::array::from_fn(|k| &f[self.ranges[i * N + k].clone()])
+    }
+
+    /// Memory layer `i` (an index into `config().layers`) of a memory module.
     pub fn layer(&self, i: usize) -> Layer<'_> {
-        let (f, r) = (self.floats(), &self.layers[i]);
+        debug_assert!(!self.cfg.is_adapter());
+        let [
+            slots,
+            w_qw,
+            w_kw,
+            w_vw,
+            w_up,
+            b_up,
+            w_qr,
+            w_kr,
+            g_o,
+            b_o,
+            w_o,
+        ] = self.layer_tensors::<11>(i);
         Layer {
-            slots: &f[r.slots.clone()],
-            w_qw: &f[r.w_qw.clone()],
-            w_kw: &f[r.w_kw.clone()],
-            w_vw: &f[r.w_vw.clone()],
-            w_up: &f[r.w_up.clone()],
-            b_up: &f[r.b_up.clone()],
-            w_qr: &f[r.w_qr.clone()],
-            w_kr: &f[r.w_kr.clone()],
-            g_o: &f[r.g_o.clone()],
-            b_o: &f[r.b_o.clone()],
-            w_o: &f[r.w_o.clone()],
+            slots,
+            w_qw,
+            w_kw,
+            w_vw,
+            w_up,
+            b_up,
+            w_qr,
+            w_kr,
+            g_o,
+            b_o,
+            w_o,
         }
     }
 
-    /// The procedure-book C, K × d.
+    /// Adapter layer `i` (an index into `config().layers`) of an adapter.
+    pub fn adapter(&self, i: usize) -> AdapterLayer<'_> {
+        debug_assert!(self.cfg.is_adapter());
+        let [w_d, b_d, w_o] = self.layer_tensors::<3>(i);
+        AdapterLayer { w_d, b_d, w_o }
+    }
+
+    /// The procedure-book C, K × d (empty for an adapter).
     pub fn book(&self) -> &[f16] {
-        &self.floats()[self.book.clone()]
+        if self.cfg.is_adapter() {
+            return &[];
+        }
+        self.ranges
+            .last()
+            .map_or(&[][..], |r| &self.floats()[r.clone()])
     }
 
     /// The procedure-book widened to f32, for the nearest-unit search and the Gram table
@@ -282,31 +281,11 @@ impl MemoryWeights {
     /// Every tensor by name with its shape and values as f32 (to save or to compare).
     pub fn tensors(&self) -> NamedTensors {
         let f = self.floats();
-        let mut out = Vec::new();
-        for (i, r) in self.layers.iter().enumerate() {
-            for (name, range) in [
-                ("slots", &r.slots),
-                ("w_qw", &r.w_qw),
-                ("w_kw", &r.w_kw),
-                ("w_vw", &r.w_vw),
-                ("w_up", &r.w_up),
-                ("b_up", &r.b_up),
-                ("w_qr", &r.w_qr),
-                ("w_kr", &r.w_kr),
-                ("g_o", &r.g_o),
-                ("b_o", &r.b_o),
-                ("w_o", &r.w_o),
-            ] {
-                out.push((format!("mem.{i}.{name}"), range.clone()));
-            }
-        }
-        out.push(("book".into(), self.book.clone()));
-        let shapes: HashMap<String, Vec<usize>> = self.cfg.tensors().into_iter().collect();
-        out.into_iter()
-            .map(|(n, r)| {
-                let shape = shapes[&n].clone();
-                (n, shape, f[r].iter().map(|v| v.to_f32()).collect())
-            })
+        self.cfg
+            .tensors()
+            .into_iter()
+            .zip(&self.ranges)
+            .map(|((n, shape), r)| (n, shape, f[r.clone()].iter().map(|v| v.to_f32()).collect()))
             .collect()
     }
 
@@ -380,6 +359,8 @@ mod tests {
             units: 8,
             unit_dim: 4,
             key_dim: 4,
+            kind: crate::memory::Kind::Memory,
+            adapter_rank: 0,
         }
     }
 

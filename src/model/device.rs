@@ -1,7 +1,8 @@
 //! The GPU path (docs/device.md): the whole decoder as one device-generic candle forward
 //! (token embedding gather, blocks, final norm, head), with the weights dequantized once
 //! from the mapped GGUF to f16 or bf16 on the device, a preallocated KV cache there, and
-//! the memory module's write and read as the candle functions of `memory::graph`.
+//! the memory module's write and read as the candle functions of `memory::graph` (or the
+//! memory-less baseline's adapter, `graph::read_adapter`, on the plan rows).
 //!
 //! A [`DeviceState`] holds B sequences (1 for greedy, 2 for the contrastive branches)
 //! that always take the same tokens: the prompt runs through all of them at once (so they
@@ -19,7 +20,9 @@ use candle_nn::rotary_emb::{rope, rope_i};
 use super::gguf::GgufFile;
 use super::llama::{Config, Loader, ModelError, RopeStyle};
 use super::quant;
-use crate::memory::graph::{MemLayer, read_keys, read_memory, write_memory};
+use crate::memory::graph::{
+    AdapterParams, MemLayer, read_adapter, read_keys, read_memory, write_memory,
+};
 use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
 
 /// What can go wrong on the device path.
@@ -193,6 +196,40 @@ impl Memory {
     }
 }
 
+/// The memory-less baseline's adapter on the device, f32: per layer `w_d`, `b_d`, `w_o`.
+struct Adapter {
+    cfg: MemoryConfig,
+    layers: Vec<[Tensor; 3]>,
+}
+
+impl Adapter {
+    fn load(w: &MemoryWeights, dev: &Device) -> Result<Self, DeviceError> {
+        let c = w.config().clone();
+        let (d, r) = (c.hidden, c.adapter_rank);
+        let t = |v: &[half::f16], shape: &[usize]| {
+            Tensor::from_slice(v, shape, dev)?.to_dtype(DType::F32)
+        };
+        let layers = (0..c.layers.len())
+            .map(|i| {
+                let l = w.adapter(i);
+                Ok([t(l.w_d, &[d, r])?, t(l.b_d, &[r])?, t(l.w_o, &[r, d])?])
+            })
+            .collect::<Result<_, DeviceError>>()?;
+        Ok(Self { cfg: c, layers })
+    }
+
+    /// The plan rows `x` (B·t × D, in `dt`) after block `li`, adapted if it is a memory
+    /// layer.
+    fn apply(&self, li: usize, x: Tensor, d: usize, dt: DType) -> Result<Tensor, DeviceError> {
+        let Some(i) = self.cfg.slot_of(li) else {
+            return Ok(x);
+        };
+        let [w_d, b_d, w_o] = &self.layers[i];
+        let y = read_adapter(&AdapterParams { w_d, b_d, w_o }, &x.to_dtype(DType::F32)?)?;
+        Ok(y.to_dtype(dt)?.reshape(((), d))?)
+    }
+}
+
 /// The decoder (and its memory module, if any) on a device.
 pub struct DeviceModel {
     cfg: Config,
@@ -208,6 +245,8 @@ pub struct DeviceModel {
     cos: Tensor,
     sin: Tensor,
     memory: Option<Memory>,
+    /// The memory-less baseline's adapter (a bundle of kind adapter), in place of memory.
+    adapter: Option<Adapter>,
 }
 
 impl DeviceModel {
@@ -299,7 +338,14 @@ impl DeviceModel {
             out_norm: vector("output_norm.weight", d)?,
             cos: to_device(cos, &[positions, h], device, dtype)?,
             sin: to_device(sin, &[positions, h], device, dtype)?,
-            memory: memory.map(|w| Memory::load(w, device)).transpose()?,
+            memory: memory
+                .filter(|w| !w.config().is_adapter())
+                .map(|w| Memory::load(w, device))
+                .transpose()?,
+            adapter: memory
+                .filter(|w| w.config().is_adapter())
+                .map(|w| Adapter::load(w, device))
+                .transpose()?,
             cfg,
             device: device.clone(),
             dtype,
@@ -376,6 +422,7 @@ impl DeviceModel {
             batch,
             capacity,
             len: 0,
+            plan_start: usize::MAX,
             k,
             v,
             prefix: None,
@@ -453,6 +500,9 @@ pub struct DeviceState {
     batch: usize,
     capacity: usize,
     len: usize,
+    /// Position of the plan marker of the prompt read last (`usize::MAX` before one):
+    /// an adapter changes the rows from there on.
+    plan_start: usize,
     /// Per block: B × KV × capacity × hd.
     k: Vec<Tensor>,
     v: Vec<Tensor>,
@@ -491,6 +541,7 @@ impl DeviceState {
     /// `Arc`) costs nothing: positions before its end are never written again.
     pub fn reset(&mut self, prefix: Option<&Arc<DevicePrefix>>) -> Result<(), DeviceError> {
         self.len = 0;
+        self.plan_start = usize::MAX;
         self.logits.clear();
         let Some(p) = prefix else {
             self.prefix = None;
@@ -531,6 +582,7 @@ impl DeviceState {
             return Err(DeviceError::Use("empty prompt".into()));
         };
         let (from, start) = (self.len, self.len + body.len());
+        self.plan_start = start;
         if let Some(ms) = &mut self.memory {
             let max = ms.prompt[0].dims()[0];
             if body.is_empty() || body.len() > max {
@@ -683,6 +735,16 @@ impl DeviceState {
             }
             None => false,
         };
+        // The adapter's rows: the marker and after.
+        let adapts = match &model.adapter {
+            Some(_) if pos >= self.plan_start => true,
+            Some(_) if pos + t > self.plan_start => {
+                return Err(DeviceError::Use(
+                    "a forward pass across the plan marker".into(),
+                ));
+            }
+            _ => false,
+        };
         let dev = &model.device;
         let (d, hd, heads, kvh) = (c.hidden, c.head_dim, c.heads, c.kv_heads);
         let group = heads / kvh;
@@ -756,6 +818,9 @@ impl DeviceState {
             let a = (gu.narrow(1, 0, c.ffn)?.silu()? * gu.narrow(1, c.ffn, c.ffn)?)?;
             x = (x + a.matmul(&blk.wdown.t()?)?)?;
             x = self.memory_layer(model, li, x, b, t, reads)?;
+            if let Some(ad) = model.adapter.as_ref().filter(|_| adapts) {
+                x = ad.apply(li, x, d, model.dtype)?;
+            }
         }
         if let Some(ms) = &mut self.memory
             && !reads
@@ -815,8 +880,8 @@ impl DeviceState {
 mod tests {
     use super::*;
     use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
-    use crate::memory::tests::{VOCAB, live_weights, tiny_cfg, tiny_gguf};
-    use crate::memory::{MemoryHook, MemoryWeights};
+    use crate::memory::tests::{VOCAB, live_weights, tiny_adapter_cfg, tiny_cfg, tiny_gguf};
+    use crate::memory::{AdapterHook, MemoryHook, MemoryWeights};
     use crate::model::generate::prefill;
     use crate::model::kv_cache::KvCache;
     use crate::model::llama::{Model, Row};
@@ -924,6 +989,36 @@ mod tests {
         for (i, wr) in losses.written.iter().enumerate() {
             assert_eq!(wr.codes, codes[i * per..(i + 1) * per], "layer {i}");
         }
+    }
+
+    #[test]
+    fn the_adapter_on_the_device_matches_the_cpu_hook() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        tiny_gguf(&path, 5);
+        let g = GgufFile::open(&path).unwrap();
+        let model = Model::load(&g, 1).unwrap();
+        let cfg = tiny_adapter_cfg();
+        let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 21)).unwrap();
+        let (tokens, start) = example();
+        let dev = DeviceModel::load(&g, Some(&w), &Device::Cpu, DType::F32, 64).unwrap();
+        let base = cpu_plan_logits(&model, &tokens, start, &mut ());
+        let mut hook = AdapterHook::new(&w).unwrap();
+        hook.begin(start);
+        let cpu = cpu_plan_logits(&model, &tokens, start, &mut hook);
+        // Two sequences: both read the same adapted rows; no procedure to give them.
+        let (got, codes) = device_plan_logits(&dev, &tokens, start, 2);
+        assert!(codes.is_empty());
+        let effect = max_diff(&cpu, &base);
+        assert!(effect > 0.5, "adapter effect {effect}");
+        let first: Vec<Vec<f32>> = got.iter().map(|l| l[..VOCAB].to_vec()).collect();
+        let second: Vec<Vec<f32>> = got.iter().map(|l| l[VOCAB..].to_vec()).collect();
+        assert_eq!(first, second);
+        let err = max_diff(&first, &cpu);
+        assert!(
+            err < 0.05 * effect,
+            "device vs cpu: {err} (effect {effect})"
+        );
     }
 
     #[test]

@@ -26,7 +26,7 @@ use crate::decode::{
     Ablation, Automaton, Constraint, ConstraintError, DecodeError, Decoder, DeviceBranches, End,
     Mode, Procedure, Rule,
 };
-use crate::memory::{MemoryError, MemoryHook, MemoryWeights};
+use crate::memory::{AdapterHook, MemoryError, MemoryHook, MemoryWeights};
 use crate::model::device::{Backend, DeviceError, DeviceModel, DevicePrefix, DeviceState};
 use crate::model::generate::{Stop, prefill};
 use crate::model::gguf::{GgufError, GgufFile};
@@ -259,8 +259,11 @@ pub struct Runtime {
     tok: Tokenizer,
     model: Model,
     hook: Option<MemoryHook<Arc<MemoryWeights>>>,
+    /// The memory-less baseline's adapter (a bundle of kind adapter: no memory, no banks).
+    adapter: Option<AdapterHook<Arc<MemoryWeights>>>,
     domains: Vec<KnownDomain>,
-    banks: Banks,
+    /// M+ and M- (none for an adapter bundle: it has no procedures).
+    banks: Option<Banks>,
     pending: Pending,
     rec: Reconstruction,
     scratch: Scratch,
@@ -349,6 +352,15 @@ impl Runtime {
             ));
         }
         let (bundle, gguf_path) = Bundle::open(bundle_dir, None)?;
+        let adapter = bundle.manifest.memory.is_adapter();
+        if adapter && (branches != 1 || opts.without_book || opts.banks.is_some()) {
+            return Err(RuntimeError::Options(format!(
+                "{} is an adapter bundle (the memory-less baseline): it has no working \
+                 memory, procedures or banks, so contrastive planning, the bank file and \
+                 without-book do not apply; plan greedily with the without-cp ablation",
+                bundle.dir.display()
+            )));
+        }
         let gguf = GgufFile::open(&gguf_path)?;
         let tok = Tokenizer::from_gguf(&gguf)?;
         let model = Model::load(&gguf, opts.threads)?;
@@ -372,11 +384,15 @@ impl Runtime {
             capacity_plus: opts.bank_capacity,
             capacity_minus: opts.bank_capacity,
         };
-        let gram = Gram::from_book(&bundle.weights.book_f32(), mc.units, mc.unit_dim)?;
         let threshold = crate::bank::DEFAULT_THRESHOLD;
-        let banks = match &opts.banks {
-            Some(path) => Banks::open(path, &fingerprint(&bundle)?, shape, gram, threshold)?,
-            None => Banks::in_memory(shape, gram, threshold)?,
+        let banks = if adapter {
+            None
+        } else {
+            let gram = Gram::from_book(&bundle.weights.book_f32(), mc.units, mc.unit_dim)?;
+            Some(match &opts.banks {
+                Some(path) => Banks::open(path, &fingerprint(&bundle)?, shape, gram, threshold)?,
+                None => Banks::in_memory(shape, gram, threshold)?,
+            })
         };
         let mut domains = Vec::with_capacity(cfg.domains.len());
         for d in &cfg.domains {
@@ -404,11 +420,14 @@ impl Runtime {
             )));
         }
         let weights = Arc::new(bundle.weights);
-        let hook = (!opts.without_memory).then(|| {
+        let hook = (!opts.without_memory && !adapter).then(|| {
             let mut h = MemoryHook::new(weights.clone(), branches, opts.max_task_tokens);
             h.without_book(opts.without_book);
             h
         });
+        let adapter = (!opts.without_memory && adapter)
+            .then(|| AdapterHook::new(weights.clone()))
+            .transpose()?;
         let mut greedy = Decoder::new(Rule::Greedy, tok.vocab_size(), opts.max_plan_tokens);
         let mut contrastive =
             Decoder::new(opts.ablation.rule(), tok.vocab_size(), opts.max_plan_tokens);
@@ -465,6 +484,7 @@ impl Runtime {
             tok,
             model,
             hook,
+            adapter,
             domains,
             banks,
             caches,
@@ -481,9 +501,9 @@ impl Runtime {
         &self.opts
     }
 
-    /// The banks (to inspect their entries).
-    pub fn banks(&self) -> &Banks {
-        &self.banks
+    /// The banks (to inspect their entries); none for an adapter bundle.
+    pub fn banks(&self) -> Option<&Banks> {
+        self.banks.as_ref()
     }
 
     /// The tokenizer of the bundle's base model.
@@ -544,12 +564,16 @@ impl Runtime {
         let w0 = known.prefix.len();
         self.caches[0].reset(Some(known.prefix.clone()));
         let mut none = ();
-        let hook: &mut dyn BlockHook = match self.hook.as_mut() {
-            Some(h) => {
+        let hook: &mut dyn BlockHook = match (self.hook.as_mut(), self.adapter.as_mut()) {
+            (Some(h), _) => {
                 h.begin(w0, w0 + body.len())?;
                 h
             }
-            None => &mut none,
+            (None, Some(a)) => {
+                a.begin(w0 + body.len());
+                a
+            }
+            (None, None) => &mut none,
         };
         prefill(
             &self.model,
@@ -568,9 +592,9 @@ impl Runtime {
         // equal logits, and contrastive planning over equal logits is greedy decoding
         // (decode::choose breaks ties by p+): then one branch runs.
         let ablation = self.opts.ablation.branches();
-        let (matched, branches) = match self.hook.as_mut() {
-            Some(h) => {
-                self.banks.reconstruct(h.codes(), &mut self.rec)?;
+        let (matched, branches) = match (self.hook.as_mut(), self.banks.as_mut()) {
+            (Some(h), Some(banks)) => {
+                banks.reconstruct(h.codes(), &mut self.rec)?;
                 let procedure = |p: Procedure| match p {
                     Procedure::Composed => None,
                     Procedure::Plus => Some(Polarity::Plus),
@@ -593,7 +617,7 @@ impl Runtime {
                 );
                 (matched, branches)
             }
-            None => ((0, 0), 1),
+            _ => ((0, 0), 1),
         };
         let t3 = Instant::now();
         if branches > 1 {
@@ -611,9 +635,10 @@ impl Runtime {
             })
             .collect();
         let mut none = ();
-        let hook: &mut dyn BlockHook = match self.hook.as_mut() {
-            Some(h) => h,
-            None => &mut none,
+        let hook: &mut dyn BlockHook = match (self.hook.as_mut(), self.adapter.as_mut()) {
+            (Some(h), _) => h,
+            (None, Some(a)) => a,
+            (None, None) => &mut none,
         };
         let mut refs: Vec<&mut KvCache> = self.caches[..branches].iter_mut().collect();
         self.model
@@ -681,9 +706,9 @@ impl Runtime {
         let t2 = Instant::now();
         let ablation = self.opts.ablation.branches();
         let codes = g.state.procedure().map(<[u8]>::to_vec);
-        let matched = match &codes {
-            Some(codes) => {
-                self.banks.reconstruct(codes, &mut self.rec)?;
+        let matched = match (&codes, self.banks.as_mut()) {
+            (Some(codes), Some(banks)) => {
+                banks.reconstruct(codes, &mut self.rec)?;
                 for (seq, &p) in ablation.iter().enumerate() {
                     let polarity = match p {
                         Procedure::Composed => continue,
@@ -698,7 +723,7 @@ impl Runtime {
                     self.rec.matched_count(Polarity::Minus),
                 )
             }
-            None => (0, 0),
+            _ => (0, 0),
         };
         let t3 = Instant::now();
         let marker = tokens[tokens.len() - 1];
@@ -751,13 +776,13 @@ impl Runtime {
         task_id: TaskId,
         success: bool,
     ) -> Result<FeedbackReport, RuntimeError> {
-        if self.hook.is_none() {
+        let Some(banks) = self.banks.as_mut().filter(|_| self.hook.is_some()) else {
             return Err(RuntimeError::Options(
                 "feedback needs the bundle's memory (R+ and R-); this runtime was opened \
-                 without_memory"
+                 without_memory or on an adapter bundle"
                     .into(),
             ));
-        }
+        };
         let rec = self
             .pending
             .take(task_id)
@@ -770,7 +795,7 @@ impl Runtime {
         } else {
             Outcome::Failure
         };
-        Ok(self.banks.feedback(outcome, rec)?)
+        Ok(banks.feedback(outcome, rec)?)
     }
 }
 

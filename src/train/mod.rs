@@ -21,7 +21,7 @@ use crate::bundle::{self, Base, Manifest, Training};
 use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
 use crate::memory::vq::Ema;
 use crate::memory::weights::{Rng, init, save_tensors};
-use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
+use crate::memory::{Kind, MemoryConfig, MemoryError, MemoryWeights};
 use crate::model::device::Backend;
 use crate::model::gguf::GgufFile;
 use crate::model::kv_cache::{KvCache, Prefix};
@@ -58,14 +58,39 @@ impl From<crate::runtime::RuntimeError> for TrainError {
     }
 }
 
-/// The memory sizes of a training config (D comes from the base model).
+/// The memory sizes of a training config (D comes from the base model). An adapter
+/// (`kind = "adapter"`, the memory-less baseline) gives `layers` and `adapter_rank` only.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Shape {
     pub layers: Vec<usize>,
+    #[serde(default)]
     pub slots: usize,
+    #[serde(default)]
     pub units: usize,
+    #[serde(default)]
     pub unit_dim: usize,
+    #[serde(default)]
     pub key_dim: usize,
+    #[serde(default)]
+    pub kind: Kind,
+    #[serde(default)]
+    pub adapter_rank: usize,
+}
+
+impl Shape {
+    /// The module's config on a base model of hidden size `hidden`.
+    pub fn config(&self, hidden: usize) -> MemoryConfig {
+        MemoryConfig {
+            layers: self.layers.clone(),
+            hidden,
+            slots: self.slots,
+            units: self.units,
+            unit_dim: self.unit_dim,
+            key_dim: self.key_dim,
+            kind: self.kind,
+            adapter_rank: self.adapter_rank,
+        }
+    }
 }
 
 /// One domain's training data.
@@ -489,14 +514,7 @@ pub fn train(config_path: &Path, opts: &RunOptions) -> Result<Report, TrainError
     let model = Model::load(&g, cfg.train.threads).map_err(|e| TrainError::Data(e.to_string()))?;
     let tok = Tokenizer::from_gguf(&g).map_err(|e| TrainError::Data(e.to_string()))?;
     let mc = model.config().clone();
-    let mem = MemoryConfig {
-        layers: cfg.memory.layers.clone(),
-        hidden: mc.hidden,
-        slots: cfg.memory.slots,
-        units: cfg.memory.units,
-        unit_dim: cfg.memory.unit_dim,
-        key_dim: cfg.memory.key_dim,
-    };
+    let mem = cfg.memory.config(mc.hidden);
     mem.check(mc.layers)?;
     let s = &cfg.train;
     let t0 = Instant::now();
@@ -680,10 +698,12 @@ impl Trainer {
         }
         let rng = &mut self.rng;
         let d = self.vars.cfg.unit_dim;
-        self.ema
-            .update(&mut self.vars.book, d, &chunks, &codes, &mut |_| {
-                rng.below(usize::MAX)
-            });
+        if !self.vars.cfg.is_adapter() {
+            self.ema
+                .update(&mut self.vars.book, d, &chunks, &codes, &mut |_| {
+                    rng.below(usize::MAX)
+                });
+        }
         self.step += 1;
         Ok((
             losses.ce.to_scalar::<f32>()? as f64,
@@ -822,7 +842,7 @@ pub fn machine() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::memory::tests::{VOCAB, tiny_cfg, tiny_gguf};
+    use crate::memory::tests::{VOCAB, tiny_adapter_cfg, tiny_cfg, tiny_gguf};
 
     fn settings() -> Settings {
         Settings {
@@ -882,6 +902,82 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(tr.vars.book, back.vars.book);
     }
+    #[test]
+    fn tiny_adapter_training_lowers_the_loss_and_resumes() {
+        // The memory-less baseline on the same kind of data: CE only, no book.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        let t = tiny_gguf(&path, 3);
+        let g = GgufFile::open(&path).unwrap();
+        let model = Model::load(&g, 1).unwrap();
+        let mem = tiny_adapter_cfg();
+        let mut rng = Rng::new(7);
+        let mut scratch = model.scratch(16, 1);
+        let feats: Vec<graph::Features> = (0..6)
+            .map(|_| {
+                let tokens: Vec<u32> = (0..24).map(|_| rng.below(VOCAB) as u32).collect();
+                graph::extract(&model, &mut scratch, &mem, None, &tokens, 15).unwrap()
+            })
+            .collect();
+        let feats = Examples::InMemory(feats);
+        let cpu = &Device::Cpu;
+        let top = FrozenTop::from_tensors(model.config(), mem.layers[0] + 1, &t, DType::F32, cpu)
+            .unwrap();
+        let s = Settings {
+            steps: 120,
+            ..settings()
+        };
+        let mut tr = Trainer::new(&mem, &s, cpu).unwrap();
+        let (before, ..) = tr.evaluate(&top, &feats, &s).unwrap();
+        while tr.step < s.steps {
+            let (_, vq) = tr.step(&top, &feats, &s).unwrap();
+            assert_eq!(vq, 0.0);
+        }
+        let (after, vq, usage) = tr.evaluate(&top, &feats, &s).unwrap();
+        assert!(after < before / 3.0, "cross-entropy {before} → {after}");
+        assert_eq!(vq, 0.0);
+        assert!(usage.is_empty());
+        assert!(tr.vars.book.is_empty());
+        let ck = dir.path().join("ck");
+        tr.save(&ck).unwrap();
+        let mut back = Trainer::load(&ck, &mem, &s, cpu).unwrap();
+        assert_eq!(
+            tr.step(&top, &feats, &s).unwrap(),
+            back.step(&top, &feats, &s).unwrap()
+        );
+    }
+
+    #[test]
+    fn the_adapter_configs_copy_their_memory_configs() {
+        // Same data, layers and [train] settings; an adapter of the memory's budget.
+        for n in [
+            "minecraft",
+            "rearrangement",
+            "glibrearrangement",
+            "virtualhome",
+        ] {
+            let read = |f: String| TrainConfig::read(&Path::new("models").join(f)).unwrap().0;
+            let (m, a) = (read(format!("{n}.toml")), read(format!("{n}-adapter.toml")));
+            assert_eq!(a.name, format!("{n}-adapter"));
+            assert_eq!(a.memory.kind, Kind::Adapter, "{n}");
+            assert_eq!(a.memory.layers, m.memory.layers, "{n}");
+            assert_eq!(format!("{:?}", a.train), format!("{:?}", m.train), "{n}");
+            assert_eq!(
+                format!("{:?}", a.domains),
+                format!("{:?}", m.domains),
+                "{n}"
+            );
+            assert_eq!(a.base, m.base);
+            let (cm, ca) = (m.memory.config(576), a.memory.config(576));
+            ca.check(30).unwrap();
+            let (pm, pa) = (cm.parameters_per_layer(), ca.parameters_per_layer());
+            assert!(
+                pa.abs_diff(pm) * 100 < pm,
+                "{n}: {pa} vs {pm} parameters a layer"
+            );
+        }
+    }
+
     #[test]
     fn tiny_training_on_token_batches() {
         // The GPU path on candle's CPU device: features computed by the top for each

@@ -1,0 +1,119 @@
+//! The memory-less baseline (an adapter bundle) in the runtime and `nesypr score`, on the
+//! real SmolLM2 GGUF and PDDLGym minecraft: at initialization it plans exactly as the base
+//! model does (the adapter adds zero), contrastive planning, bank files and feedback are
+//! refused with a clear error, and `nesypr score --bundle` scores it and records the figures.
+
+use std::path::Path;
+use std::process::Command;
+
+use nesypr::bundle::{self, Manifest};
+use nesypr::decode::Ablation;
+use nesypr::memory::weights::init;
+use nesypr::memory::{Kind, MemoryConfig, MemoryWeights};
+use nesypr::pddl::{Domain, Problem};
+use nesypr::runtime::{Runtime, RuntimeError, RuntimeOptions};
+
+/// An adapter bundle at initialization in `dir`, from the committed minecraft bundle's base
+/// and models/minecraft-adapter.toml.
+fn adapter_bundle(dir: &Path) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut m = Manifest::read(&root.join("models/minecraft")).expect("models/minecraft");
+    let cfg = MemoryConfig {
+        layers: vec![26, 27, 28, 29],
+        hidden: m.base.hidden,
+        slots: 0,
+        units: 0,
+        unit_dim: 0,
+        key_dim: 0,
+        kind: Kind::Adapter,
+        adapter_rank: 997,
+    };
+    cfg.check(m.base.blocks).unwrap();
+    m.name = "minecraft-adapter".into();
+    m.memory = cfg.clone();
+    m.metrics.clear();
+    m.training.config =
+        std::fs::read_to_string(root.join("models/minecraft-adapter.toml")).unwrap();
+    let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 0)).unwrap();
+    bundle::save(dir, m, &w).unwrap();
+}
+
+fn greedy() -> RuntimeOptions {
+    RuntimeOptions {
+        ablation: Ablation::WithoutCp,
+        max_plan_tokens: 24,
+        ..RuntimeOptions::default()
+    }
+}
+
+#[test]
+fn an_adapter_bundle_plans_greedily_and_refuses_what_needs_memory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("minecraft-adapter");
+    adapter_bundle(&dir);
+    let a = nesypr::assets::dir();
+    let d = Domain::from_file(&a.join("pddlgym/minecraft.pddl")).unwrap();
+    let p = Problem::from_file(&a.join("pddlgym/minecraft_test/test_problem0.pddl"), &d).unwrap();
+
+    // At initialization the adapter adds zero: the base model's plan, token for token.
+    let mut rt = Runtime::open(&dir, greedy()).expect("adapter bundle");
+    assert!(rt.banks().is_none());
+    let got = rt.plan(1, &d, &p).expect("plan");
+    assert_eq!(got.branches, 1);
+    let base = Runtime::open(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/minecraft")
+            .as_path(),
+        RuntimeOptions {
+            without_memory: true,
+            ..greedy()
+        },
+    )
+    .expect("models/minecraft")
+    .plan(1, &d, &p)
+    .expect("base plan");
+    assert!(got.tokens_out > 0);
+    assert_eq!(got.text, base.text);
+    let e = rt.feedback(1, true).unwrap_err().to_string();
+    assert!(e.contains("adapter bundle"), "{e}");
+
+    // Contrastive planning, a bank file and without-book need the memory.
+    for opts in [
+        RuntimeOptions::default(),
+        RuntimeOptions {
+            banks: Some(tmp.path().join("banks.bin")),
+            ..greedy()
+        },
+        RuntimeOptions {
+            without_book: true,
+            ..greedy()
+        },
+    ] {
+        let e = Runtime::open(&dir, opts).err().expect("refused");
+        assert!(matches!(e, RuntimeError::Options(_)), "{e}");
+        assert!(e.to_string().contains("without-cp"), "{e}");
+    }
+}
+
+#[test]
+fn nesypr_score_scores_an_adapter_bundle() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("minecraft-adapter");
+    adapter_bundle(&dir);
+    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["score", "--limit", "1", "--max-tokens", "16", "--record"])
+        .arg("--bundle")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("minecraft_test"), "{stdout}");
+    let m = Manifest::read(&dir).unwrap();
+    assert!(m.memory.is_adapter());
+    assert_eq!(m.metrics.get("minecraft_test.problems"), Some(&1.0));
+}
