@@ -57,7 +57,7 @@ fn an_adapter_bundle_plans_greedily_and_refuses_what_needs_memory() {
 
     // At initialization the adapter adds zero: the base model's plan, token for token.
     let mut rt = Runtime::open(&dir, greedy()).expect("adapter bundle");
-    assert!(rt.banks().is_none());
+    assert!(rt.banks().is_none() && !rt.learns());
     let got = rt.plan(1, &d, &p).expect("plan");
     assert_eq!(got.branches, 1);
     let base = Runtime::open(
@@ -116,4 +116,37 @@ fn nesypr_score_scores_an_adapter_bundle() {
     let m = Manifest::read(&dir).unwrap();
     assert!(m.memory.is_adapter());
     assert_eq!(m.metrics.get("minecraft_test.problems"), Some(&1.0));
+}
+
+#[test]
+fn nesypr_eval_runs_the_memoryless_configuration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("minecraft-adapter");
+    adapter_bundle(&dir);
+    let out = tmp.path().join("results");
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--suite", "minecraft", "--config", "memoryless"])
+        .args(["--sets", "test", "--limit", "2", "--seeds", "1"])
+        .args(["--max-tokens", "16", "--bundle"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let json = std::fs::read_to_string(out.join("minecraft/memoryless.json")).unwrap();
+    let r: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(r["config"], "memoryless");
+    // Under another configuration the adapter bundle is refused.
+    let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["eval", "--suite", "minecraft", "--config", "without-cp"])
+        .args(["--sets", "test", "--limit", "1", "--seeds", "1", "--bundle"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--config memoryless only"), "{err}");
 }

@@ -258,6 +258,8 @@ impl Agent for RuntimeAgent {
 
     fn feedback(&mut self, task_id: u64, success: bool) -> Result<(), EvalError> {
         match self.first.remove(&task_id) {
+            // The base LM and the memory-less baseline learn nothing from feedback.
+            Some(_) if !self.rt.learns() => Ok(()),
             Some(id) => self
                 .rt
                 .feedback(id, success)

@@ -482,7 +482,7 @@ pub fn summary(out: &Path) -> Result<(), EvalError> {
 }
 
 /// The configurations issue 10 asks for, by file name; `-drop` runs of the open loop only.
-const EXPECTED: [&str; 10] = [
+const EXPECTED: [&str; 11] = [
     "full",
     "plus-only",
     "minus-only",
@@ -491,6 +491,7 @@ const EXPECTED: [&str; 10] = [
     "follow-minus",
     "without-book",
     "base",
+    "memoryless",
     "full-grammar",
     "full-applicable",
 ];
@@ -515,11 +516,8 @@ fn missing(suite: &super::Suite, mine: &[&RunResult]) -> String {
     if !absent.is_empty() {
         let _ = writeln!(s, "| not run: {} | | | | | | | |", absent.join(", "));
     }
-    // The paper's memory-less baseline is the base LM fine-tuned like NeSyPr's memory;
-    // `base` is the base LM as it ships.
-    s.push_str(
-        "| memory-less baseline (the base LM fine-tuned the same way, no memory module): not run, no such model was trained | | | | | | | |\n",
-    );
+    // `memoryless` is the paper's memory-less baseline (the base LM fine-tuned the same
+    // way, an adapter bundle); `base` is the base LM as it ships.
     s
 }
 

@@ -28,13 +28,16 @@ use crate::runtime::RuntimeOptions;
 pub enum AgentSpec {
     /// NeSyPr's runtime on a bundle: an ablation of contrastive planning (`full` is the
     /// paper's), a decoding constraint, optionally without the procedure-book or without
-    /// the memory module (the base LM).
+    /// the memory module (the base LM); or, `memoryless`, greedy plans of an adapter
+    /// bundle (the fine-tuned baseline without memory, docs/memory.md).
     Nesypr {
         bundle: PathBuf,
         ablation: String,
         constrain: String,
         without_book: bool,
         without_memory: bool,
+        #[serde(default)]
+        memoryless: bool,
         threads: usize,
         max_plan_tokens: usize,
         /// Where the model runs: `cpu` (our kernels) or `cuda[:N]` (docs/device.md).
@@ -63,10 +66,13 @@ impl AgentSpec {
                 constrain,
                 without_book,
                 without_memory,
+                memoryless,
                 ..
             } => {
                 let mut s = if *without_memory {
                     "base".to_string()
+                } else if *memoryless {
+                    "memoryless".to_string()
                 } else if *without_book {
                     "without-book".to_string()
                 } else {
@@ -103,12 +109,30 @@ impl AgentSpec {
                 constrain,
                 without_book,
                 without_memory,
+                memoryless,
                 threads,
                 max_plan_tokens,
                 device,
                 dtype,
             } => {
                 let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
+                let adapter = crate::bundle::Manifest::read(bundle)
+                    .map_err(|e| bad(&e))?
+                    .memory
+                    .is_adapter();
+                if adapter != *memoryless {
+                    return Err(EvalError::Agent(format!(
+                        "{}: {}",
+                        bundle.display(),
+                        if adapter {
+                            "an adapter bundle (the memory-less baseline) runs as --config \
+                             memoryless only"
+                        } else {
+                            "--config memoryless needs an adapter bundle (kind = \"adapter\", \
+                             models/NAME-adapter)"
+                        }
+                    )));
+                }
                 let opts = RuntimeOptions {
                     ablation: ablation.parse::<Ablation>().map_err(|e| bad(&e))?,
                     constrain: constrain.parse::<Mode>().map_err(|e| bad(&e))?,
@@ -762,7 +786,7 @@ impl Ctx<'_> {
 /// How `nesypr eval` names an agent.
 #[derive(Debug, Clone)]
 pub struct AgentArgs {
-    /// `--config`: an ablation name, `without-book`, `base`, `planner` or
+    /// `--config`: an ablation name, `without-book`, `base`, `memoryless`, `planner` or
     /// `planner-optimal`.
     pub config: String,
     pub constrain: String,
@@ -792,7 +816,7 @@ impl AgentSpec {
             });
         }
         let (ablation, without_book, without_memory) = match name {
-            "without-book" => ("without-cp", true, false),
+            "without-book" | "memoryless" => ("without-cp", name == "without-book", false),
             "base" => ("without-cp", false, true),
             a if Ablation::NAMES.contains(&a) => (a, false, false),
             _ => {
@@ -800,15 +824,25 @@ impl AgentSpec {
                     what: "configuration",
                     name: name.into(),
                     known: format!(
-                        "{}, without-book, base, planner, planner-optimal, fast-downward",
+                        "{}, without-book, base, memoryless, planner, planner-optimal, \
+                         fast-downward",
                         Ablation::NAMES.join(", ")
                     ),
                 });
             }
         };
+        // The memory-less baseline's bundle is the suite's, trained as an adapter.
+        let memoryless = name == "memoryless";
         let bundle = match &args.bundle {
             Some(b) => b.clone(),
-            None => Path::new("models").join(Suite::find(suite)?.bundle),
+            None => {
+                let b = Suite::find(suite)?.bundle;
+                Path::new("models").join(if memoryless {
+                    format!("{b}-adapter")
+                } else {
+                    b.to_string()
+                })
+            }
         };
         Ok(AgentSpec::Nesypr {
             bundle,
@@ -816,6 +850,7 @@ impl AgentSpec {
             constrain: args.constrain.clone(),
             without_book,
             without_memory,
+            memoryless,
             threads: args.threads,
             max_plan_tokens: args.max_plan_tokens,
             device: args.device.clone(),
@@ -881,3 +916,48 @@ pub fn virtualhome_problems() -> Result<Vec<String>, EvalError> {
 }
 
 const SUITES_PDDLGYM: [&str; 3] = ["minecraft", "rearrangement", "glibrearrangement"];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(config: &str) -> AgentArgs {
+        AgentArgs {
+            config: config.into(),
+            constrain: "none".into(),
+            bundle: None,
+            timeout_s: None,
+            threads: 1,
+            max_plan_tokens: 16,
+            device: "cpu".into(),
+            dtype: "f16".into(),
+        }
+    }
+
+    #[test]
+    fn memoryless_is_the_suites_adapter_bundle_and_nothing_else() {
+        let spec = AgentSpec::parse(&args("memoryless"), "minecraft").unwrap();
+        assert_eq!(spec.label(), "memoryless");
+        let AgentSpec::Nesypr {
+            bundle, ablation, ..
+        } = &spec
+        else {
+            panic!("{spec:?}")
+        };
+        assert_eq!(bundle, Path::new("models/minecraft-adapter"));
+        assert_eq!(ablation, "without-cp");
+        // A memory bundle under `memoryless` is refused before the model loads.
+        let on_memory = AgentSpec::parse(
+            &AgentArgs {
+                bundle: Some("models/minecraft".into()),
+                ..args("memoryless")
+            },
+            "minecraft",
+        )
+        .unwrap();
+        let e = on_memory.build(Loop::Open).err().unwrap().to_string();
+        assert!(e.contains("needs an adapter bundle"), "{e}");
+        let full = AgentSpec::parse(&args("full"), "minecraft").unwrap();
+        assert_eq!(full.label(), "full");
+    }
+}

@@ -501,6 +501,12 @@ impl Runtime {
         &self.opts
     }
 
+    /// Whether [`Runtime::feedback`] has banks to learn into: a memory bundle opened with
+    /// its memory (not `without_memory`, not an adapter bundle).
+    pub fn learns(&self) -> bool {
+        self.hook.is_some() && self.banks.is_some()
+    }
+
     /// The banks (to inspect their entries); none for an adapter bundle.
     pub fn banks(&self) -> Option<&Banks> {
         self.banks.as_ref()
