@@ -949,7 +949,9 @@ mod tests {
 
     #[test]
     fn the_adapter_configs_copy_their_memory_configs() {
-        // Same data, layers and [train] settings; an adapter of the memory's budget.
+        // Same data, layers and [train] settings (but the steps: a run on the GPU stops at
+        // its --time-limit, and each config records the steps its bundle had); an adapter of
+        // the memory's budget.
         for n in [
             "minecraft",
             "rearrangement",
@@ -961,7 +963,11 @@ mod tests {
             assert_eq!(a.name, format!("{n}-adapter"));
             assert_eq!(a.memory.kind, Kind::Adapter, "{n}");
             assert_eq!(a.memory.layers, m.memory.layers, "{n}");
-            assert_eq!(format!("{:?}", a.train), format!("{:?}", m.train), "{n}");
+            let same_steps = Settings {
+                steps: m.train.steps,
+                ..a.train.clone()
+            };
+            assert_eq!(format!("{same_steps:?}"), format!("{:?}", m.train), "{n}");
             assert_eq!(
                 format!("{:?}", a.domains),
                 format!("{:?}", m.domains),
