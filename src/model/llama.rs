@@ -674,6 +674,38 @@ struct Kv<'a> {
     scale: f32,
 }
 
+impl Kv<'_> {
+    /// Positions held (prefix and own segment).
+    fn len(&self) -> usize {
+        (self.seg[0].0.len() + self.seg[1].0.len()) / self.kv_dim
+    }
+
+    /// The keys of the segment holding position `p`, and the positions it spans.
+    #[cfg(target_arch = "x86_64")]
+    fn segment_of(&self, p: usize) -> (&[f32], usize, usize) {
+        let plen = self.seg[0].0.len() / self.kv_dim;
+        if p < plen {
+            (self.seg[0].0, 0, plen)
+        } else {
+            (self.seg[1].0, plen, self.len())
+        }
+    }
+
+    /// The key and value of this KV head (`hd` wide) at position `p`.
+    #[inline(always)]
+    fn row(&self, p: usize, hd: usize) -> (&[f32], &[f32]) {
+        let [(pk, pv), (ok, ov)] = self.seg;
+        let plen = pk.len() / self.kv_dim;
+        let (k, v, o) = if p < plen {
+            (pk, pv, p * self.kv_dim)
+        } else {
+            (ok, ov, (p - plen) * self.kv_dim)
+        };
+        let o = o + self.at;
+        (&k[o..o + hd], &v[o..o + hd])
+    }
+}
+
 /// A query head that attends to the first `n` positions of a [`Kv`].
 #[derive(Clone, Copy)]
 struct Query<'a> {
@@ -722,9 +754,9 @@ fn attend<const NQ: usize>(isa: Isa, kv: &Kv, queries: &[Query], out: &mut [f32]
     }
     let _ = isa;
     if d64 {
-        attend_heads::<64, NQ>(kv, queries, out)
+        attend_heads::<64, NQ>(kv, queries, out, &mut ByQuery)
     } else {
-        attend_heads::<0, NQ>(kv, queries, out)
+        attend_heads::<0, NQ>(kv, queries, out, &mut ByQuery)
     }
 }
 
@@ -735,7 +767,7 @@ unsafe fn attend_avx2<const HD: usize, const NQ: usize>(
     queries: &[Query],
     out: &mut [f32],
 ) {
-    attend_heads::<HD, NQ>(kv, queries, out);
+    attend_heads::<HD, NQ>(kv, queries, out, &mut ByQuery);
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -745,35 +777,143 @@ unsafe fn attend_avx512<const HD: usize, const NQ: usize>(
     queries: &[Query],
     out: &mut [f32],
 ) {
-    attend_heads::<HD, NQ>(kv, queries, out);
+    if HD == 64 && queries.len() >= WIDE_QUERIES {
+        let mut wide = Transposed::<64> {
+            kt: [[0.0; SCORE_CHUNK]; 64],
+        };
+        attend_heads::<HD, NQ>(kv, queries, out, &mut wide);
+    } else {
+        attend_heads::<HD, NQ>(kv, queries, out, &mut ByQuery);
+    }
+}
+
+/// Queries from which a chunk's keys are transposed once for all of them (a prefill
+/// group: several rows × the query heads of a KV head).
+#[cfg(target_arch = "x86_64")]
+const WIDE_QUERIES: usize = 8;
+
+/// How [`attend_heads`] computes the scores q·k / √hd of a chunk of positions: each must be
+/// `dot(q, k) · scale` to the bit, so that logits do not depend on the path.
+trait ChunkScores {
+    /// Fills `st[i].scores[p - c0]` for every query `i` and position `p` in
+    /// `c0..c1.min(queries[i].n)`.
+    fn scores(&mut self, kv: &Kv, queries: &[Query], st: &mut [Online], c0: usize, c1: usize);
+}
+
+/// Query by query, position by position, with [`dot`].
+struct ByQuery;
+
+impl ChunkScores for ByQuery {
+    #[inline(always)]
+    fn scores(&mut self, kv: &Kv, queries: &[Query], st: &mut [Online], c0: usize, c1: usize) {
+        for (q, o) in queries.iter().zip(st.iter_mut()) {
+            let hd = q.q.len();
+            for p in c0..c1.min(q.n) {
+                o.scores[p - c0] = dot(q.q, kv.row(p, hd).0) * kv.scale;
+            }
+        }
+    }
+}
+
+/// The chunk's keys transposed once (`kt[d][p - c0]`, by AVX-512 gathers), then 16
+/// positions per register for each query: lane p accumulates dimension 8c + j into the
+/// accumulator of j, c in order, and the 8 accumulators are added in order, which are
+/// [`dot`]'s products, lanes and order of additions (its sum of the lanes starts from
+/// −0.0, and −0.0 + x = x). So every score is bit-identical to [`ByQuery`]'s, with no
+/// horizontal sum per position and one read of the keys for all the queries.
+#[cfg(target_arch = "x86_64")]
+struct Transposed<const HD: usize> {
+    kt: [[f32; SCORE_CHUNK]; HD],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<const HD: usize> ChunkScores for Transposed<HD> {
+    #[inline(always)]
+    fn scores(&mut self, kv: &Kv, queries: &[Query], st: &mut [Online], c0: usize, c1: usize) {
+        use std::arch::x86_64::*;
+        const LANES: usize = 16;
+        let kt = &mut self.kt;
+        let mut p = c0;
+        while p < c1 {
+            let (seg, start, end) = kv.segment_of(p);
+            if p + LANES <= c1.min(end) {
+                let at = (p - start) * kv.kv_dim + kv.at;
+                // Row p + 15 lies in the segment, so every gathered element does.
+                let rows = &seg[at..at + (LANES - 1) * kv.kv_dim + HD];
+                // SAFETY: the instances that reach here run with AVX-512 F (only
+                // `attend_avx512` builds them); every index below addresses `rows`.
+                unsafe {
+                    let step = _mm512_set1_epi32(kv.kv_dim as i32);
+                    let idx = _mm512_mullo_epi32(
+                        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+                        step,
+                    );
+                    for (d, col) in kt.iter_mut().enumerate() {
+                        let v = _mm512_i32gather_ps::<4>(idx, rows.as_ptr().add(d));
+                        _mm512_storeu_ps(col.as_mut_ptr().add(p - c0), v);
+                    }
+                }
+                p += LANES;
+            } else {
+                let k = kv.row(p, HD).0;
+                for (col, &x) in kt.iter_mut().zip(k) {
+                    col[p - c0] = x;
+                }
+                p += 1;
+            }
+        }
+        for (q, o) in queries.iter().zip(st.iter_mut()) {
+            let Ok(qa) = <&[f32; HD]>::try_from(q.q) else {
+                ByQuery.scores(kv, std::slice::from_ref(q), std::slice::from_mut(o), c0, c1);
+                continue;
+            };
+            let blocks = c1.min(q.n).saturating_sub(c0).div_ceil(LANES);
+            for b in 0..blocks {
+                // SAFETY: AVX-512 F as above; `scores` holds SCORE_CHUNK = 2 × LANES.
+                unsafe {
+                    let mut a = [_mm512_setzero_ps(); 8];
+                    for c in 0..HD / 8 {
+                        for (j, aj) in a.iter_mut().enumerate() {
+                            let k = _mm512_loadu_ps(kt[8 * c + j].as_ptr().add(LANES * b));
+                            *aj =
+                                _mm512_add_ps(*aj, _mm512_mul_ps(_mm512_set1_ps(qa[8 * c + j]), k));
+                        }
+                    }
+                    let mut s = a[0];
+                    for aj in &a[1..] {
+                        s = _mm512_add_ps(s, *aj);
+                    }
+                    let s = _mm512_mul_ps(s, _mm512_set1_ps(kv.scale));
+                    _mm512_storeu_ps(o.scores.as_mut_ptr().add(LANES * b), s);
+                }
+            }
+        }
+    }
 }
 
 /// softmax(q·K / √hd) · V of each query (at most `NQ`) over its positions
 /// `0..n`, in chunks of [`SCORE_CHUNK`] absolute positions, so that the result does not
 /// depend on where the prefix ends; query `i`'s result goes to `out[i·hd..(i + 1)·hd]`.
 /// A chunk's keys and values are read from memory once for all the queries (then from L1);
-/// each query's arithmetic is that of the query alone. `HD` is the head dimension when known at compile time, 0 otherwise.
+/// each query's arithmetic is that of the query alone, and `scores` computes a chunk's
+/// scores (either way to the same bits). `HD` is the head dimension when known at compile
+/// time, 0 otherwise.
 #[inline(always)]
-fn attend_heads<const HD: usize, const NQ: usize>(kv: &Kv, queries: &[Query], out: &mut [f32]) {
+fn attend_heads<const HD: usize, const NQ: usize>(
+    kv: &Kv,
+    queries: &[Query],
+    out: &mut [f32],
+    scores: &mut impl ChunkScores,
+) {
     let nq = queries.len();
     assert!(nq <= NQ);
     let Some(first) = queries.first() else {
         return;
     };
     let hd = if HD == 0 { first.q.len() } else { HD };
-    let (kvd, g) = (kv.kv_dim, kv.at);
-    let [(pk, pv), (ok, ov)] = kv.seg;
-    let plen = pk.len() / kvd;
     let n = queries.iter().map(|q| q.n).max().unwrap_or(0);
-    assert!(n <= plen + ok.len() / kvd);
-    let row = |p: usize| {
-        let (k, v, o) = if p < plen {
-            (pk, pv, p * kvd)
-        } else {
-            (ok, ov, (p - plen) * kvd)
-        };
-        (&k[o + g..o + g + hd], &v[o + g..o + g + hd])
-    };
+    assert!(n <= kv.len());
+    let row = |p: usize| kv.row(p, hd);
     let mut st = [Online {
         acc: [0.0; MAX_HEAD_DIM],
         scores: [0.0; SCORE_CHUNK],
@@ -783,11 +923,7 @@ fn attend_heads<const HD: usize, const NQ: usize>(kv: &Kv, queries: &[Query], ou
     let st = &mut st[..nq];
     for c0 in (0..n).step_by(SCORE_CHUNK) {
         let c1 = (c0 + SCORE_CHUNK).min(n);
-        for (q, o) in queries.iter().zip(st.iter_mut()) {
-            for p in c0..c1.min(q.n) {
-                o.scores[p - c0] = dot(q.q, row(p).0) * kv.scale;
-            }
-        }
+        scores.scores(kv, queries, st, c0, c1);
         for (q, o) in queries.iter().zip(st.iter_mut()) {
             let len = q.n.saturating_sub(c0).min(SCORE_CHUNK);
             let sc = &mut o.scores[..len];
@@ -1009,6 +1145,55 @@ fn rope(x: &mut [f32], table: &[f32], style: RopeStyle) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::quant::tests::Lcg;
+
+    /// Every attention build this CPU runs (AVX-512 with the transposed keys for a group of
+    /// queries, AVX2, portable) gives the bits of the portable query-by-query pass: groups
+    /// of causal queries (each its own length, ragged chunk ends) over a prefix and an own
+    /// segment whose boundary falls inside a chunk, and single decode queries.
+    #[test]
+    fn attention_builds_equal_the_portable_pass() {
+        let mut rng = Lcg(11);
+        let (kvd, hd) = (192, 64);
+        for (plen, own) in [(340, 251), (0, 77), (45, 3), (16, 16)] {
+            let mut seg =
+                |n: usize| -> Vec<f32> { (0..n * kvd).map(|_| rng.f32() * 3.0).collect() };
+            let (pk, pv, ok, ov) = (seg(plen), seg(plen), seg(own), seg(own));
+            let total = plen + own;
+            let qs: Vec<f32> = (0..MAX_QUERIES * hd).map(|_| rng.f32() * 3.0).collect();
+            for at in [0, 64, 128] {
+                let kv = Kv {
+                    seg: [(&pk, &pv), (&ok, &ov)],
+                    at,
+                    kv_dim: kvd,
+                    scale: 0.125,
+                };
+                for count in [1, 3, MAX_QUERIES - 1, MAX_QUERIES] {
+                    let queries: Vec<Query> = (0..count)
+                        .map(|i| Query {
+                            q: &qs[i * hd..(i + 1) * hd],
+                            n: total - (count - 1 - i) / 3,
+                        })
+                        .collect();
+                    let mut want = vec![0f32; count * hd];
+                    attend_heads::<0, MAX_QUERIES>(&kv, &queries, &mut want, &mut ByQuery);
+                    for k in Kernels::available() {
+                        let mut got = vec![0f32; count * hd];
+                        attend::<MAX_QUERIES>(k.isa(), &kv, &queries, &mut got);
+                        let same = got
+                            .iter()
+                            .zip(&want)
+                            .all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(
+                            same,
+                            "{:?}: {count} queries, {plen} + {own} positions",
+                            k.isa()
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     /// e^x is within 3 ulp of the exact value from −87 to 88 (2.97 measured), 0 below,
     /// infinite above.

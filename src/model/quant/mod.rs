@@ -168,6 +168,7 @@ pub type RowsFn = fn(w: &[u8], x: &[ActBlock], out: &mut [f32]);
 /// Where a tiled kernel's results go: the matmul's output width `n` and the first weight
 /// row (`j0`) and activation row (`r0`) of the tile.
 #[derive(Debug, Clone, Copy)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 struct Tile {
     n: usize,
     j0: usize,
