@@ -62,6 +62,15 @@ impl Daemon {
     /// Starts the daemon on `dir` (its config and banks live there) and waits until it
     /// serves.
     fn start(dir: &Path, instance: &str, extra: &str) -> Daemon {
+        let mut d = Daemon::spawn(dir, instance, extra);
+        d.wait_serving();
+        d.client();
+        d
+    }
+
+    /// Starts the daemon on `dir`, in `dir` (iceoryx2 reads `config/iceoryx2.toml` there if
+    /// there is one), without waiting.
+    fn spawn(dir: &Path, instance: &str, extra: &str) -> Daemon {
         let cfg = dir.join("serve.toml");
         std::fs::write(
             &cfg,
@@ -77,29 +86,32 @@ impl Daemon {
             .args(["serve", "--config"])
             .arg(&cfg)
             .env("RUST_LOG", "nesypr=debug")
+            .current_dir(dir)
             .stderr(std::fs::File::create(&log).expect("log"))
             .spawn()
             .expect("nesypr serve");
-        let mut d = Daemon {
+        Daemon {
             child,
             instance: instance.into(),
             log,
-        };
-        // Its own word, not a client's connection: right after a SIGKILL the dead daemon's
-        // server may still be listed until its node is removed.
+        }
+    }
+
+    /// Waits until the daemon says it serves: its own word, not a client's connection (right
+    /// after a SIGKILL the dead daemon's server may still be listed until its node is
+    /// removed).
+    fn wait_serving(&mut self) {
         let t0 = Instant::now();
-        while !d.log_text().contains(": serving") {
-            if let Ok(Some(status)) = d.child.try_wait() {
+        while !self.log_text().contains(": serving") {
+            if let Ok(Some(status)) = self.child.try_wait() {
                 panic!(
                     "the daemon exited ({status}) before serving:\n{}",
-                    d.log_text()
+                    self.log_text()
                 );
             }
-            assert!(t0.elapsed() < TIMEOUT, "not serving:\n{}", d.log_text());
+            assert!(t0.elapsed() < TIMEOUT, "not serving:\n{}", self.log_text());
             std::thread::sleep(Duration::from_millis(50));
         }
-        d.client();
-        d
     }
 
     fn client(&self) -> Client {
@@ -112,12 +124,7 @@ impl Daemon {
     }
 
     fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .args([format!("-{sig}"), self.child.id().to_string()])
-            .status()
-            .expect("kill")
-            .success();
-        assert!(ok, "kill -{sig}");
+        signal(&self.child, sig);
     }
 
     fn rss_kib(&self) -> u64 {
@@ -137,32 +144,59 @@ impl Drop for Daemon {
     }
 }
 
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([format!("-{sig}"), child.id().to_string()])
+        .status()
+        .expect("kill")
+        .success();
+    assert!(ok, "kill -{sig}");
+}
+
+/// This test binary as the child process `role` against `instance`.
+fn child(role: &str, instance: &str) -> Command {
+    let mut cmd = Command::new(std::env::current_exe().expect("exe"));
+    cmd.args(["child_role", "--exact", "--nocapture", "--test-threads=1"])
+        .env(ROLE, role)
+        .env(INSTANCE, instance)
+        .stdout(Stdio::piped());
+    cmd
+}
+
+type Out = BufReader<std::process::ChildStdout>;
+
+fn started(cmd: &mut Command) -> (Child, Out) {
+    let mut child = cmd.spawn().expect("spawn");
+    let out = BufReader::new(child.stdout.take().expect("stdout"));
+    (child, out)
+}
+
+/// Reads `out` up to a line `want`.
+fn wait_line(out: &mut Out, want: &str) {
+    let mut line = String::new();
+    loop {
+        line.clear();
+        assert!(
+            out.read_line(&mut line).expect("read") > 0,
+            "the child ended before `{want}`"
+        );
+        if line.trim_end() == want {
+            return;
+        }
+    }
+}
+
 /// A child client process running `role` against `instance`.
-fn spawn(
-    role: &str,
-    instance: &str,
-    count: usize,
-) -> (Child, BufReader<std::process::ChildStdout>) {
+fn spawn(role: &str, instance: &str, count: usize) -> (Child, Out) {
     spawn_with(role, instance, count, 1)
 }
 
-fn spawn_with(
-    role: &str,
-    instance: &str,
-    count: usize,
-    plan_every: usize,
-) -> (Child, BufReader<std::process::ChildStdout>) {
-    let mut child = Command::new(std::env::current_exe().expect("exe"))
-        .args(["child_role", "--exact", "--nocapture", "--test-threads=1"])
-        .env(ROLE, role)
-        .env(INSTANCE, instance)
-        .env(COUNT, count.to_string())
-        .env(PLAN_EVERY, plan_every.to_string())
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("spawn");
-    let out = BufReader::new(child.stdout.take().expect("stdout"));
-    (child, out)
+fn spawn_with(role: &str, instance: &str, count: usize, plan_every: usize) -> (Child, Out) {
+    started(
+        child(role, instance)
+            .env(COUNT, count.to_string())
+            .env(PLAN_EVERY, plan_every.to_string()),
+    )
 }
 
 /// Plans until answered, across daemon restarts: what a perception process does.
@@ -191,6 +225,11 @@ fn child_role() {
     // libtest has written `test child_role ... ` without a newline: end that line, so that
     // every line of ours starts with its tag.
     println!();
+    match role.as_str() {
+        "stand-in-daemon" => return stand_in_daemon(&instance),
+        "remover" => return remove_dead_nodes(),
+        _ => {}
+    }
     let mut client = Client::connect_wait(&instance, TIMEOUT).expect("connect");
     let t = tiny();
     match role.as_str() {
@@ -533,4 +572,263 @@ fn concurrent_clients_get_exactly_one_answer_each_and_memory_stays_flat() {
         "resident memory {rss_before} kB → {rss_after} kB ({:+.1} %)",
         growth * 100.0
     );
+}
+
+// Start-up beside a dead or live predecessor (docs/ipc.md, The daemon). These tests run the
+// daemon and its fellow processes in a folder whose `config/iceoryx2.toml` gives them an
+// iceoryx2 prefix of their own: no other test's process sees (or removes) their nodes.
+
+type Ts = iceoryx2::prelude::ipc_threadsafe::Service;
+
+/// Services the stand-in daemon holds beside the instance's: removing its node then takes a
+/// while, long enough to stop the process that removes it half-way.
+const PADDING: usize = 400;
+
+/// What a SIGKILLed daemon leaves, slow to remove: a node of the daemon's name with the
+/// instance's services (the daemon's default limits) and a plan server, plus `PADDING`
+/// services of its own. Prints `ready`, then waits to be killed.
+fn stand_in_daemon(instance: &str) {
+    use iceoryx2::prelude::{NodeBuilder, NodeName, ServiceName};
+    use nesypr::ipc::services::{Limits, Services, quiet_iceoryx2};
+    quiet_iceoryx2();
+    let name = nesypr::ipc::daemon::node_name(instance);
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&name).expect("node name"))
+        .create::<Ts>()
+        .expect("node");
+    let limits = Limits {
+        max_clients: 16,
+        requests_per_client: 2,
+    };
+    let svc = Services::create(&node, instance, limits).expect("services");
+    let _server = svc.plan.server_builder().create().expect("server");
+    let _padding: Vec<_> = (0..PADDING)
+        .map(|i| {
+            node.service_builder(&ServiceName::new(&format!("{instance}/pad/{i}")).expect("name"))
+                .event()
+                .create()
+                .expect("padding service")
+        })
+        .collect();
+    println!("ready");
+    std::thread::sleep(Duration::from_secs(600));
+}
+
+/// Removes the stale resources of every dead node, as any iceoryx2 process does when it
+/// creates a node (here waiting for whoever else removes one); prints `removed` when done.
+fn remove_dead_nodes() {
+    use iceoryx2::prelude::{CallbackProgression, Config, Node, NodeState};
+    nesypr::ipc::services::quiet_iceoryx2();
+    println!("removing");
+    Node::<Ts>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(d) = state {
+            d.blocking_remove_stale_resources(Duration::from_secs(600))
+                .expect("remove a dead node");
+        }
+        CallbackProgression::Continue
+    })
+    .expect("list the nodes");
+    println!("removed");
+}
+
+/// A folder whose processes use the iceoryx2 prefix `prefix`, and the config of an observer
+/// there that never removes dead nodes by itself.
+fn isolated(prefix: &str) -> (tempfile::TempDir, iceoryx2::prelude::Config) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    std::fs::create_dir(dir.path().join("config")).expect("config dir");
+    std::fs::write(
+        dir.path().join("config/iceoryx2.toml"),
+        format!("[global]\nprefix = \"{prefix}\"\n"),
+    )
+    .expect("iceoryx2 config");
+    use iceoryx2::prelude::SemanticString;
+    let mut c = iceoryx2::prelude::Config::default();
+    c.global.prefix = iceoryx2::prelude::FileName::new(prefix.as_bytes()).expect("prefix");
+    c.global.node.cleanup_dead_nodes_on_creation = false;
+    c.global.node.cleanup_dead_nodes_on_destruction = false;
+    c.global.service.cleanup_dead_nodes_on_open = false;
+    (dir, c)
+}
+
+fn observer(cfg: &iceoryx2::prelude::Config) -> iceoryx2::prelude::Node<Ts> {
+    iceoryx2::prelude::NodeBuilder::new()
+        .config(cfg)
+        .create::<Ts>()
+        .expect("observer node")
+}
+
+/// How many of the stand-in's padding services are left.
+fn padding_left(cfg: &iceoryx2::prelude::Config, instance: &str) -> usize {
+    use iceoryx2::service::Service;
+    let pad = format!("{instance}/pad/");
+    let mut n = 0;
+    Ts::list(cfg, |s| {
+        n += usize::from(s.static_details.name().as_str().starts_with(&pad));
+        iceoryx2::prelude::CallbackProgression::Continue
+    })
+    .expect("list the services");
+    n
+}
+
+/// The servers the instance's plan service lists.
+fn plan_servers(cfg: &iceoryx2::prelude::Config, instance: &str) -> usize {
+    use iceoryx2::service::port_factory::PortFactory;
+    use nesypr::ipc::payload::{PlanRequest, PlanResponse};
+    let name = iceoryx2::prelude::ServiceName::new(&format!("{instance}/plan")).expect("name");
+    observer(cfg)
+        .service_builder(&name)
+        .request_response::<PlanRequest, PlanResponse>()
+        .open()
+        .expect("the plan service")
+        .dynamic_config()
+        .number_of_servers()
+}
+
+/// A SIGKILLed stand-in daemon in `dir`, and a process removing its node, stopped (SIGSTOP)
+/// half-way: it holds the node's cleaner lock until it is continued. Checks on the way that
+/// a live stand-in makes the daemon refuse to start.
+fn dead_daemon_being_removed(
+    dir: &Path,
+    cfg: &iceoryx2::prelude::Config,
+    instance: &str,
+) -> (Child, Out) {
+    let (mut stand_in, mut out) = started(child("stand-in-daemon", instance).current_dir(dir));
+    wait_line(&mut out, "ready");
+
+    // Alive, it serves the instance: a daemon refuses to start beside it, before loading.
+    let mut second = Daemon::spawn(dir, instance, "");
+    let status = second.child.wait().expect("wait");
+    assert!(
+        !status.success()
+            && second
+                .log_text()
+                .contains("already served by a running daemon"),
+        "a second daemon of the instance refuses to start ({status}):\n{}",
+        second.log_text()
+    );
+
+    stand_in.kill().expect("SIGKILL the stand-in");
+    stand_in.wait().expect("reap");
+    assert_eq!(padding_left(cfg, instance), PADDING, "nothing removed yet");
+    let (remover, mut out) = started(child("remover", instance).current_dir(dir));
+    wait_line(&mut out, "removing");
+    let t0 = Instant::now();
+    while padding_left(cfg, instance) == PADDING {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the remover does not remove"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    signal(&remover, "STOP");
+    let left = padding_left(cfg, instance);
+    assert!(
+        left > 0,
+        "the remover was stopped half-way (raise PADDING if this machine is faster)"
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    assert_eq!(padding_left(cfg, instance), left, "the remover is stopped");
+    // iceoryx2's own sweep, at every node creation, gives up on a node being removed.
+    let c = observer(cfg).try_cleanup_dead_nodes();
+    assert_eq!(
+        (c.cleanups, c.failed_cleanups),
+        (0, 1),
+        "try_cleanup_dead_nodes skips the node another process is removing"
+    );
+    (remover, out)
+}
+
+/// Session 1's restart failure: right after a SIGKILL another process (a client) was removing
+/// the dead daemon's node when the new daemon started, and iceoryx2's sweep skips such a node
+/// (`dead_nodes_removed=0 failed=1`), so the new daemon found the dead one's server and never
+/// served. Start-up now waits for that removal (`blocking_remove_stale_resources`, up to 5 s).
+#[test]
+fn startup_waits_while_another_process_removes_the_dead_daemon() {
+    let (dir, cfg) = isolated(&format!("nsyw{}_", std::process::id()));
+    let instance = unique("wait");
+    let (remover, mut out) = dead_daemon_being_removed(dir.path(), &cfg, &instance);
+
+    let mut d = Daemon::spawn(dir.path(), &instance, "max_plan_tokens = 1");
+    // It sweeps right after creating its node: wait for the node, then a little longer.
+    let name = nesypr::ipc::daemon::node_name(&instance);
+    let t0 = Instant::now();
+    while !live_node(&cfg, &name) {
+        assert!(t0.elapsed() < TIMEOUT, "no daemon node:\n{}", d.log_text());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(
+        !d.log_text().contains(": starting"),
+        "the start-up waits while the dead daemon's node is being removed:\n{}",
+        d.log_text()
+    );
+    signal(&remover, "CONT");
+    wait_line(&mut out, "removed");
+    d.wait_serving();
+    let log = d.log_text();
+    assert!(
+        log.contains("dead_nodes_removed=1 failed=0"),
+        "the start-up counts the dead daemon removed, after waiting:\n{log}"
+    );
+    assert!(!log.contains("server of no live daemon"), "{log}");
+    assert_eq!(
+        plan_servers(&cfg, &instance),
+        1,
+        "only the new daemon serves"
+    );
+}
+
+/// When the removal takes longer than start-up waits (5 s; here the remover stays stopped),
+/// the daemon says so and serves beside the dead server (the plan service admits 2): a
+/// client still gets its answer, and once the removal ends the dead server is gone.
+#[test]
+fn startup_serves_beside_a_dead_daemon_it_cannot_remove() {
+    let (dir, cfg) = isolated(&format!("nsyb{}_", std::process::id()));
+    let instance = unique("beside");
+    let (remover, mut out) = dead_daemon_being_removed(dir.path(), &cfg, &instance);
+
+    let mut d = Daemon::spawn(dir.path(), &instance, "max_plan_tokens = 1");
+    d.wait_serving();
+    let log = d.log_text();
+    assert!(
+        log.contains("cannot remove a dead node") && log.contains("dead_nodes_removed=0 failed=1"),
+        "{log}"
+    );
+    assert!(log.contains("server of no live daemon"), "{log}");
+    assert_eq!(plan_servers(&cfg, &instance), 2);
+    let (mut client, lines) = started(
+        child("stream", &instance)
+            .env(COUNT, "1")
+            .current_dir(dir.path()),
+    );
+    let replies: Vec<String> = lines
+        .lines()
+        .map_while(Result::ok)
+        .filter(|l| l.starts_with("reply "))
+        .collect();
+    assert!(client.wait().expect("client").success());
+    assert_eq!(replies.len(), 1, "{replies:?}");
+    assert!(replies[0].ends_with(" Planned"), "{replies:?}");
+
+    signal(&remover, "CONT");
+    wait_line(&mut out, "removed");
+    assert_eq!(plan_servers(&cfg, &instance), 1, "the dead server is gone");
+}
+
+/// Whether a live node named `name` is listed.
+fn live_node(cfg: &iceoryx2::prelude::Config, name: &str) -> bool {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::{CallbackProgression, Node, NodeState};
+    let mut found = false;
+    Node::<Ts>::list(cfg, |state| {
+        if let NodeState::Alive(v) = state {
+            found |= v
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == name);
+        }
+        CallbackProgression::Continue
+    })
+    .expect("list the nodes");
+    found
 }

@@ -2,7 +2,7 @@
 //! docs/ipc.md), each measured here with real processes where a process boundary matters:
 //! this test binary re-runs itself with NESYPR_ICE_ROLE set to play the other process.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::process::ExitStatusExt;
 use std::process::{Child, Command, Stdio};
@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory;
+use nesypr::ipc::client::{Look, look};
 
 const ROLE: &str = "NESYPR_ICE_ROLE";
 const SERVICE: &str = "NESYPR_ICE_SERVICE";
@@ -77,6 +78,7 @@ fn spawn(
     cmd.args(["child_role", "--exact", "--nocapture", "--test-threads=1"])
         .env(ROLE, role)
         .env(SERVICE, service)
+        .stdin(Stdio::piped())
         .stdout(Stdio::piped());
     if let Some(p) = prefix {
         cmd.env(PREFIX, p);
@@ -124,8 +126,119 @@ fn child_role() {
             println!("slept");
             println!("wait: {:?}", node.wait(Duration::from_millis(1)));
         }
+        // A server that answers its first request on cue (a line on stdin) and drops the
+        // request at once, as the daemon does; it lives on until stdin closes.
+        "answer-on-cue" => {
+            let server = request_response(&node, &service)
+                .server_builder()
+                .create()
+                .expect("server");
+            println!("ready");
+            let active = loop {
+                if let Some(a) = server.receive().expect("receive") {
+                    break a;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            };
+            println!("received");
+            let mut stdin = std::io::stdin().lines();
+            stdin.next();
+            active.send_copy(*active.payload() + 1).expect("answer");
+            drop(active);
+            println!("answered");
+            stdin.for_each(drop);
+        }
         r => panic!("unknown role {r}"),
     }
+}
+
+/// The plain request-response service of these tests, `u64` → `u64`.
+fn request_response(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, u64, (), u64, ()>
+{
+    node.service_builder(&ServiceName::new(name).expect("name"))
+        .request_response::<u64, u64>()
+        .open_or_create()
+        .expect("service")
+}
+
+/// Found in session 3: a `PendingResponse` reads `is_connected() == false` as soon as the
+/// server drops the `ActiveRequest`, which the daemon does right after sending the answer, so
+/// the answer may be waiting in a request that already reads disconnected. A client that
+/// looked at `receive()` (empty) and *then* at `is_connected()` (false) took an answer that
+/// landed between the two for a vanished daemon (once in 200,000 requests of bench/ipc).
+/// `nesypr::ipc::client::look`, the clients' one look at a request in flight, reads
+/// `is_connected` first; this test makes a server process answer and drop exactly between
+/// the two reads, and fails if `look` reads them the other way round.
+#[test]
+fn an_answer_between_the_two_reads_is_not_taken_for_a_vanished_server() {
+    let name = unique("answer-drop");
+    let (mut server, mut out) = spawn("answer-on-cue", &name, None);
+    let mut cue = server.stdin.take().expect("stdin");
+    let node = node();
+    let client = request_response(&node, &name)
+        .client_builder()
+        .create()
+        .expect("client");
+    let pending = client.send_copy(41).expect("send");
+    let mut line = String::new();
+    let mut next_line = |out: &mut BufReader<_>| {
+        line.clear();
+        out.read_line(&mut line).expect("read");
+        line.trim().to_string()
+    };
+    assert_eq!(next_line(&mut out), "received");
+
+    let mut first_receive = None;
+    let looked = look(
+        || pending.is_connected(),
+        || {
+            let r = pending.receive().map(|r| r.map(|a| *a));
+            first_receive = Some(r);
+            // The server answers and lets go of the request between the two reads.
+            writeln!(cue, "answer").expect("cue");
+            assert_eq!(next_line(&mut out), "answered");
+            r
+        },
+    )
+    .expect("look");
+    assert_eq!(
+        first_receive,
+        Some(Ok(None)),
+        "no answer yet at the first receive"
+    );
+    assert!(
+        !pending.is_connected(),
+        "iceoryx2: the request reads disconnected once the server dropped it"
+    );
+    assert_eq!(
+        looked,
+        Look::Waiting,
+        "an answer landing after an empty receive is not a vanished server"
+    );
+    let again = look(
+        || pending.is_connected(),
+        || pending.receive().map(|r| r.map(|a| *a)),
+    )
+    .expect("look");
+    assert_eq!(
+        again,
+        Look::Answered(42),
+        "the answer waits in the disconnected request"
+    );
+    assert_eq!(
+        look(
+            || pending.is_connected(),
+            || pending.receive().map(|r| r.map(|a| *a))
+        )
+        .expect("look"),
+        Look::Gone,
+        "answered and let go: nothing more will come"
+    );
+    drop(cue);
+    assert!(server.wait().expect("server").success());
 }
 
 /// A subscriber that has not called `receive()` or `update_connections()` is not attached:

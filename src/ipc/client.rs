@@ -125,6 +125,33 @@ pub struct Ack {
     pub seq: u64,
 }
 
+/// What one look at a request in flight found.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Look<T> {
+    Answered(T),
+    /// No answer yet, the server still holds the request.
+    Waiting,
+    /// No answer, and the server let go of the request (it died or stopped).
+    Gone,
+}
+
+/// One look at a request in flight, given its `PendingResponse::is_connected` and `receive`.
+/// `is_connected` is read *first*: iceoryx2 0.10 disconnects a request as soon as the server
+/// drops it, which the daemon does right after sending the answer, so read the other way
+/// round an answer that lands between the two reads would be taken for a vanished daemon
+/// (tests/ipc_iceoryx2.rs drives that interleaving with a server process).
+pub fn look<T, E>(
+    is_connected: impl FnOnce() -> bool,
+    receive: impl FnOnce() -> Result<Option<T>, E>,
+) -> Result<Look<T>, E> {
+    let connected = is_connected();
+    Ok(match receive()? {
+        Some(answer) => Look::Answered(answer),
+        None if connected => Look::Waiting,
+        None => Look::Gone,
+    })
+}
+
 /// A connection to one daemon instance.
 pub struct Client {
     /// Owns the ports below (kept alive with them).
@@ -235,16 +262,14 @@ impl Client {
             .notify_with_custom_event_id(REQUEST_SENT)
             .map_err(ice("waking the daemon"))?;
         loop {
-            // Read `is_connected` first: the daemon sends its answer, then lets go of the
-            // request, so a disconnected request may still have its answer waiting.
-            let connected = pending.is_connected();
-            if let Some(r) = pending.receive().map_err(ice("receiving a response"))? {
-                return Reply::of(&r, t0.elapsed());
+            match look(
+                || pending.is_connected(),
+                || pending.receive().map_err(ice("receiving a response")),
+            )? {
+                Look::Answered(r) => return Reply::of(&r, t0.elapsed()),
+                Look::Waiting => self.sleep(t0, timeout)?,
+                Look::Gone => return Err(IpcError::Disconnected),
             }
-            if !connected {
-                return Err(IpcError::Disconnected);
-            }
-            self.sleep(t0, timeout)?;
         }
     }
 

@@ -181,7 +181,7 @@ where
 {
     services::quiet_iceoryx2();
     services::check_instance(&cfg.instance)?;
-    let name = format!("{DAEMON_NODE}{}", cfg.instance);
+    let name = node_name(&cfg.instance);
     let node = NodeBuilder::new()
         .name(&NodeName::new(&name).map_err(ice(format!("node name `{name}`")))?)
         .create::<S>()
@@ -328,9 +328,11 @@ where
     Ok(summary)
 }
 
-/// The daemon's node name is this and the instance: a starting daemon recognizes a live one
-/// of its instance by it.
-const DAEMON_NODE: &str = "nesypr-serve/";
+/// The iceoryx2 node name of the daemon serving `instance`: a starting daemon recognizes a
+/// live one of its instance by it.
+pub fn node_name(instance: &str) -> String {
+    format!("nesypr-serve/{instance}")
+}
 
 /// How long start-up waits for another process that is removing the same dead node.
 const STALE_WAIT: Duration = Duration::from_secs(5);
