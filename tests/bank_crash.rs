@@ -2,7 +2,8 @@
 //! NESYPR_BANK_CRASH_FILE set) applies a deterministic stream of feedback events and prints
 //! `ack N` after event N is acknowledged; the test kills it with SIGKILL at random points,
 //! many times, and after every kill checks that the file loads and holds exactly the first
-//! N or N+1 events (every acknowledged one, plus at most the one in flight).
+//! N or N+1 events (every acknowledged one, plus at most the one in flight), and is the same
+//! as a replay of them.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -67,6 +68,9 @@ fn crash_writer() {
     let Some(path) = std::env::var_os(ENV) else {
         return;
     };
+    // libtest has written `test crash_writer ... ` without a newline: end that line, or the
+    // first `ack` would not start its line and would not be read back.
+    println!();
     let mut banks = open(Path::new(&path));
     for n in banks.seq() + 1..=1_000_000 {
         let (polarity, r) = event(n);
@@ -123,13 +127,14 @@ fn a_writer_killed_at_any_point_leaves_every_acknowledged_update() {
 
         let banks = open(&path);
         let seq = banks.seq();
-        // The guarantee: every acknowledged update is in the file, and the file is a prefix
-        // of the writer's stream (the replay below). More than one unacknowledged event
-        // committed (seen on a quiet machine: 2) means an ack line was not read back; that
-        // is under investigation (see the session note), so it is counted, not asserted.
+        // The guarantee (docs/bank.md): every acknowledged update is in the file; of the
+        // unacknowledged ones only the event in flight may be (its commit done, its `ack`
+        // line not yet written), nothing beyond it, since the writer starts event N+1 only
+        // after acknowledging N; and the file is a prefix of the writer's stream (the replay
+        // below).
         assert!(
-            seq >= acknowledged,
-            "round {round}: file holds {seq} events, {acknowledged} were acknowledged"
+            seq == acknowledged || seq == acknowledged + 1,
+            "round {round}: file holds {seq} events, {acknowledged} were acknowledged (expected {acknowledged}, or one more in flight)"
         );
         in_flight_seen += usize::from(seq > acknowledged);
         acknowledged = seq;
