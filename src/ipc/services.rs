@@ -20,6 +20,7 @@ use std::fmt::Debug;
 
 use iceoryx2::node::Node;
 use iceoryx2::port::event_id::EventId;
+use iceoryx2::prelude::IceoryxSend;
 use iceoryx2::service::Service;
 use iceoryx2::service::port_factory::{PortFactory, event, publish_subscribe, request_response};
 use iceoryx2::service::service_name::ServiceName;
@@ -143,22 +144,17 @@ impl<S: Service> Services<S> {
             .max_nodes(nodes)
             .open_or_create()
             .map_err(ice(format!("creating {instance}/feedback/ack")))?;
-        let daemon = node
-            .service_builder(&name(instance, "daemon")?)
-            .event()
-            .max_notifiers(n + 2 * (1 + RESTART_SLACK))
-            .max_listeners(1 + RESTART_SLACK)
-            .max_nodes(nodes)
-            .open_or_create()
-            .map_err(ice(format!("creating {instance}/daemon")))?;
-        let clients = node
-            .service_builder(&name(instance, "clients")?)
-            .event()
-            .max_notifiers(2 * (1 + RESTART_SLACK))
-            .max_listeners(n)
-            .max_nodes(nodes)
-            .open_or_create()
-            .map_err(ice(format!("creating {instance}/clients")))?;
+        let event = |leaf: &str, notifiers: usize, listeners: usize| {
+            node.service_builder(&name(instance, leaf)?)
+                .event()
+                .max_notifiers(notifiers)
+                .max_listeners(listeners)
+                .max_nodes(nodes)
+                .open_or_create()
+                .map_err(ice(format!("creating {instance}/{leaf}")))
+        };
+        let daemon = event("daemon", n + 2 * (1 + RESTART_SLACK), 1 + RESTART_SLACK)?;
+        let clients = event("clients", 2 * (1 + RESTART_SLACK), n)?;
         Ok(Services {
             plan,
             feedback,
@@ -173,8 +169,6 @@ impl<S: Service> Services<S> {
     pub fn open(node: &Node<S>, instance: &str) -> Result<Self, IpcError> {
         check_instance(instance)?;
         let missing = || IpcError::NoDaemon(instance.into());
-        use iceoryx2::service::builder::event::EventOpenError as E;
-        use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as P;
         use iceoryx2::service::builder::request_response::RequestResponseOpenError as R;
         let plan = match node
             .service_builder(&name(instance, "plan")?)
@@ -187,28 +181,10 @@ impl<S: Service> Services<S> {
         if plan.dynamic_config().number_of_servers() == 0 {
             return Err(missing());
         }
-        let feedback = match node
-            .service_builder(&name(instance, "feedback")?)
-            .publish_subscribe::<Feedback>()
-            .open()
-        {
-            Err(P::DoesNotExist) => return Err(missing()),
-            r => r.map_err(ice(format!("opening {instance}/feedback")))?,
-        };
-        let ack = match node
-            .service_builder(&name(instance, "feedback/ack")?)
-            .publish_subscribe::<FeedbackAck>()
-            .open()
-        {
-            Err(P::DoesNotExist) => return Err(missing()),
-            r => r.map_err(ice(format!("opening {instance}/feedback/ack")))?,
-        };
-        let event = |leaf: &str| match node.service_builder(&name(instance, leaf)?).event().open() {
-            Err(E::DoesNotExist) => Err(missing()),
-            r => r.map_err(ice(format!("opening {instance}/{leaf}"))),
-        };
-        let daemon = event("daemon")?;
-        let clients = event("clients")?;
+        let feedback = open_topic(node, instance, "feedback")?;
+        let ack = open_topic(node, instance, "feedback/ack")?;
+        let daemon = open_event(node, instance, "daemon")?;
+        let clients = open_event(node, instance, "clients")?;
         Ok(Services {
             plan,
             feedback,
@@ -216,5 +192,35 @@ impl<S: Service> Services<S> {
             daemon,
             clients,
         })
+    }
+}
+
+/// Opens a topic the daemon created; `IpcError::NoDaemon` if there is none.
+fn open_topic<S: Service, T: Debug + IceoryxSend>(
+    node: &Node<S>,
+    instance: &str,
+    leaf: &str,
+) -> Result<publish_subscribe::PortFactory<S, T, ()>, IpcError> {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as E;
+    match node
+        .service_builder(&name(instance, leaf)?)
+        .publish_subscribe::<T>()
+        .open()
+    {
+        Err(E::DoesNotExist) => Err(IpcError::NoDaemon(instance.into())),
+        r => r.map_err(ice(format!("opening {instance}/{leaf}"))),
+    }
+}
+
+/// Opens an event service the daemon created; `IpcError::NoDaemon` if there is none.
+fn open_event<S: Service>(
+    node: &Node<S>,
+    instance: &str,
+    leaf: &str,
+) -> Result<event::PortFactory<S>, IpcError> {
+    use iceoryx2::service::builder::event::EventOpenError as E;
+    match node.service_builder(&name(instance, leaf)?).event().open() {
+        Err(E::DoesNotExist) => Err(IpcError::NoDaemon(instance.into())),
+        r => r.map_err(ice(format!("opening {instance}/{leaf}"))),
     }
 }
