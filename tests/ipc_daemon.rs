@@ -684,6 +684,17 @@ fn plan_servers(cfg: &iceoryx2::prelude::Config, instance: &str) -> usize {
         .number_of_servers()
 }
 
+/// A child process killed and reaped when dropped, also when a test fails half-way (a
+/// stopped remover or a sleeping stand-in would otherwise outlive the test).
+struct Reaped(Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// A SIGKILLed stand-in daemon in `dir`, and a process removing its node, stopped (SIGSTOP)
 /// half-way: it holds the node's cleaner lock until it is continued. Checks on the way that
 /// a live stand-in makes the daemon refuse to start.
@@ -691,8 +702,9 @@ fn dead_daemon_being_removed(
     dir: &Path,
     cfg: &iceoryx2::prelude::Config,
     instance: &str,
-) -> (Child, Out) {
-    let (mut stand_in, mut out) = started(child("stand-in-daemon", instance).current_dir(dir));
+) -> (Reaped, Out) {
+    let (stand_in, mut out) = started(child("stand-in-daemon", instance).current_dir(dir));
+    let mut stand_in = Reaped(stand_in);
     wait_line(&mut out, "ready");
 
     // Alive, it serves the instance: a daemon refuses to start beside it, before loading.
@@ -707,10 +719,11 @@ fn dead_daemon_being_removed(
         second.log_text()
     );
 
-    stand_in.kill().expect("SIGKILL the stand-in");
-    stand_in.wait().expect("reap");
+    stand_in.0.kill().expect("SIGKILL the stand-in");
+    stand_in.0.wait().expect("reap");
     assert_eq!(padding_left(cfg, instance), PADDING, "nothing removed yet");
     let (remover, mut out) = started(child("remover", instance).current_dir(dir));
+    let remover = Reaped(remover);
     wait_line(&mut out, "removing");
     let t0 = Instant::now();
     while padding_left(cfg, instance) == PADDING {
@@ -720,7 +733,7 @@ fn dead_daemon_being_removed(
         );
         std::thread::sleep(Duration::from_millis(1));
     }
-    signal(&remover, "STOP");
+    signal(&remover.0, "STOP");
     let left = padding_left(cfg, instance);
     assert!(
         left > 0,
@@ -762,7 +775,7 @@ fn startup_waits_while_another_process_removes_the_dead_daemon() {
         "the start-up waits while the dead daemon's node is being removed:\n{}",
         d.log_text()
     );
-    signal(&remover, "CONT");
+    signal(&remover.0, "CONT");
     wait_line(&mut out, "removed");
     d.wait_serving();
     let log = d.log_text();
@@ -796,21 +809,22 @@ fn startup_serves_beside_a_dead_daemon_it_cannot_remove() {
     );
     assert!(log.contains("server of no live daemon"), "{log}");
     assert_eq!(plan_servers(&cfg, &instance), 2);
-    let (mut client, lines) = started(
+    let (client, lines) = started(
         child("stream", &instance)
             .env(COUNT, "1")
             .current_dir(dir.path()),
     );
+    let mut client = Reaped(client);
     let replies: Vec<String> = lines
         .lines()
         .map_while(Result::ok)
         .filter(|l| l.starts_with("reply "))
         .collect();
-    assert!(client.wait().expect("client").success());
+    assert!(client.0.wait().expect("client").success());
     assert_eq!(replies.len(), 1, "{replies:?}");
     assert!(replies[0].ends_with(" Planned"), "{replies:?}");
 
-    signal(&remover, "CONT");
+    signal(&remover.0, "CONT");
     wait_line(&mut out, "removed");
     assert_eq!(plan_servers(&cfg, &instance), 1, "the dead server is gone");
 }

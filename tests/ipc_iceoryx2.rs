@@ -134,10 +134,12 @@ fn child_role() {
                 .create()
                 .expect("server");
             println!("ready");
+            let t0 = Instant::now();
             let active = loop {
                 if let Some(a) = server.receive().expect("receive") {
                     break a;
                 }
+                assert!(t0.elapsed() < Duration::from_secs(60), "no request came");
                 std::thread::sleep(Duration::from_millis(1));
             };
             println!("received");

@@ -112,3 +112,27 @@ fn the_python_client_plans_and_feeds_back_through_the_same_layouts() {
     let status = daemon.wait().expect("daemon");
     assert!(status.success(), "{status:?}");
 }
+
+/// The Python client's one look at a request in flight reads `is_connected` before `receive`
+/// (docs/ipc.md, iceoryx2 behaviour 6): tests/ipc_look.py makes a server process answer and
+/// drop the request exactly between `look`'s two reads, and fails if `look` then says the
+/// server is gone.
+#[test]
+fn the_python_client_takes_an_answer_between_its_two_reads() {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let out = Command::new(venv_python())
+        .arg(root().join("tests/ipc_look.py"))
+        .arg(format!("nesypr-test/py-look/{}-{t}", std::process::id()))
+        .output()
+        .expect("python");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("look: waiting, answered, gone"),
+        "{}\n{text}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

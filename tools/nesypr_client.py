@@ -144,6 +144,20 @@ def _put(field, text: bytes, limit: int, name: str) -> int:
     return len(text)
 
 
+def look(is_connected, receive):
+    """One look at a request in flight, given its `is_connected` and `receive`:
+    ("answered", response), ("waiting", None) or ("gone", None). `is_connected` is read
+    first: iceoryx2 disconnects a request as soon as the server drops it, which the daemon
+    does right after sending the answer, so read the other way round an answer landing
+    between the two reads would be taken for a vanished daemon (docs/ipc.md; the Rust
+    client's `client::look`; tests/ipc_look.py drives that interleaving)."""
+    connected = is_connected()
+    r = receive()
+    if r is not None:
+        return "answered", r
+    return ("waiting" if connected else "gone"), None
+
+
 class Client:
     """One connection to the daemon of `instance`; use it from one thread."""
 
@@ -194,13 +208,10 @@ class Client:
         self.daemon.notify_with_custom_event_id(iox2.EventId.new(REQUEST_SENT))
         deadline = t0 + timeout
         while True:
-            # is_connected first: the daemon sends its answer, then lets go of the request,
-            # so a disconnected request may still have its answer waiting.
-            connected = pending.is_connected
-            r = pending.receive()
-            if r is not None:
+            seen, r = look(lambda: pending.is_connected, pending.receive)
+            if seen == "answered":
                 break
-            if not connected:
+            if seen == "gone":
                 raise ConnectionError("the daemon went away before answering")
             self._sleep(deadline)
         rt = time.monotonic() - t0
