@@ -8,8 +8,8 @@
 //! [--clients N] [--plan-every N] [--threads N] [--out FILE]` (defaults 2000, 50, 20,
 //! 10000, 4, 100, and the daemon's runtime on 2 threads):
 //! 1. `--refused` unknown-domain requests from one client, back to back, answered by the IPC
-//!    thread; then `--idle` more, each after a second of idling (both processes asleep, as
-//!    around a plan);
+//!    thread; then `--idle` more after each pause of 1, 10, 100 and 1000 ms (at 1 s both
+//!    processes are asleep, as around a plan);
 //! 2. `--planned` planned requests (the smallest real task, one plan token) from one client,
 //!    which sleeps through the plan and is woken by the planner thread;
 //! 3. the soak: `--clients` client processes (this binary re-run with NESYPR_BENCH_IPC
@@ -31,9 +31,14 @@ use std::time::{Duration, Instant};
 use nesypr::ipc::{Client, Status, Task};
 
 const TIMEOUT: Duration = Duration::from_secs(600);
-/// The pause before each request of the `--idle` section: as long as a plan, so that both
-/// sides are asleep when the request comes, as for a planned one.
-const IDLE: Duration = Duration::from_millis(1000);
+/// The pauses before each request of the `--idle` rows, up to as long as a plan (both sides
+/// asleep when the request comes, as for a planned one): where the cost of waking up sets in.
+const IDLE: [Duration; 4] = [
+    Duration::from_millis(1),
+    Duration::from_millis(10),
+    Duration::from_millis(100),
+    Duration::from_millis(1000),
+];
 /// Set in a soak client process: `INSTANCE FIRST_ID COUNT PLAN_EVERY`.
 const ROLE: &str = "NESYPR_BENCH_IPC";
 
@@ -248,12 +253,15 @@ fn main() {
     line(format!(
         "| {refused} | refused by the IPC thread (unknown domain), back to back | {p50:.1} | {p99:.1} | {max:.1} |"
     ));
-    let mut v = overheads(&c, idle, &unknown, Status::UnknownDomain, 500_000, IDLE);
-    let (p50, p99, max) = quantiles(&mut v);
-    line(format!(
-        "| {idle} | refused by the IPC thread, each after {} ms idle | {p50:.1} | {p99:.1} | {max:.1} |",
-        IDLE.as_millis()
-    ));
+    for (k, pause) in IDLE.into_iter().enumerate() {
+        let first = 500_000 + 10_000 * k as u64;
+        let mut v = overheads(&c, idle, &unknown, Status::UnknownDomain, first, pause);
+        let (p50, p99, max) = quantiles(&mut v);
+        line(format!(
+            "| {idle} | refused by the IPC thread, each after {} ms idle | {p50:.1} | {p99:.1} | {max:.1} |",
+            pause.as_millis()
+        ));
+    }
     let t0 = Instant::now();
     let mut v = overheads(
         &c,
