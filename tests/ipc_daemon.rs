@@ -127,6 +127,14 @@ impl Daemon {
         signal(&self.child, sig);
     }
 
+    /// SIGTERM, and a clean exit: its node and ports leave with it (a test in an iceoryx2
+    /// prefix of its own has nobody else to remove them).
+    fn stop(&mut self) {
+        self.signal("TERM");
+        let status = self.child.wait().expect("wait");
+        assert!(status.success(), "{status}\n{}", self.log_text());
+    }
+
     fn rss_kib(&self) -> u64 {
         let s =
             std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).expect("status");
@@ -404,14 +412,9 @@ fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_surviv
     }
     drop(many);
 
-    d.signal("TERM");
+    // SIGTERM ends the daemon cleanly.
     let mut d = d;
-    let status = d.child.wait().expect("wait");
-    assert!(
-        status.success(),
-        "SIGTERM ends the daemon cleanly: {status:?}\n{}",
-        d.log_text()
-    );
+    d.stop();
     let log = d.log_text();
     assert!(
         log.contains("SIGTERM or SIGINT: stopping") && log.contains("stopped"),
@@ -496,9 +499,8 @@ fn sigkill_and_restart_keep_every_acknowledged_update_and_clients_carry_on() {
     );
 
     // SIGTERM: queued feedback applied, banks closed, exit 0; a third start sees them all.
-    d.signal("TERM");
     let mut d = d;
-    assert!(d.child.wait().expect("wait").success(), "{}", d.log_text());
+    d.stop();
     drop(d);
     let d = Daemon::start(dir.path(), &instance, extra);
     let log = d.log_text();
@@ -789,6 +791,7 @@ fn startup_waits_while_another_process_removes_the_dead_daemon() {
         1,
         "only the new daemon serves"
     );
+    d.stop();
 }
 
 /// When the removal takes longer than start-up waits (5 s; here the remover stays stopped),
@@ -827,6 +830,7 @@ fn startup_serves_beside_a_dead_daemon_it_cannot_remove() {
     signal(&remover.0, "CONT");
     wait_line(&mut out, "removed");
     assert_eq!(plan_servers(&cfg, &instance), 1, "the dead server is gone");
+    d.stop();
 }
 
 /// Whether a live node named `name` is listed.
