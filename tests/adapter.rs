@@ -9,7 +9,7 @@ use std::process::Command;
 use nesypr::bundle::{self, Manifest};
 use nesypr::decode::Ablation;
 use nesypr::memory::weights::init;
-use nesypr::memory::{Kind, MemoryConfig, MemoryWeights};
+use nesypr::memory::{MemoryConfig, MemoryWeights};
 use nesypr::pddl::{Domain, Problem};
 use nesypr::runtime::{Runtime, RuntimeError, RuntimeOptions};
 
@@ -18,16 +18,7 @@ use nesypr::runtime::{Runtime, RuntimeError, RuntimeOptions};
 fn adapter_bundle(dir: &Path) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut m = Manifest::read(&root.join("models/minecraft")).expect("models/minecraft");
-    let cfg = MemoryConfig {
-        layers: vec![26, 27, 28, 29],
-        hidden: m.base.hidden,
-        slots: 0,
-        units: 0,
-        unit_dim: 0,
-        key_dim: 0,
-        kind: Kind::Adapter,
-        adapter_rank: 997,
-    };
+    let cfg = MemoryConfig::adapter(vec![26, 27, 28, 29], m.base.hidden, 997);
     cfg.check(m.base.blocks).unwrap();
     m.name = "minecraft-adapter".into();
     m.memory = cfg.clone();

@@ -94,6 +94,21 @@ pub enum MemoryError {
 }
 
 impl MemoryConfig {
+    /// An adapter of `rank` after blocks `layers`: none of the memory's sizes (a
+    /// [`Kind::Adapter`] has no slots, book or keys; `check` refuses them).
+    pub fn adapter(layers: Vec<usize>, hidden: usize, rank: usize) -> Self {
+        Self {
+            layers,
+            hidden,
+            slots: 0,
+            units: 0,
+            unit_dim: 0,
+            key_dim: 0,
+            kind: Kind::Adapter,
+            adapter_rank: rank,
+        }
+    }
+
     /// Chunks per slot, q = D/d (0 for an adapter).
     pub fn chunks(&self) -> usize {
         self.hidden.checked_div(self.unit_dim).unwrap_or(0)
@@ -290,15 +305,7 @@ mod unit_tests {
         c.units = 300;
         assert!(c.check(30).is_err());
         // An adapter: a rank, and none of the memory's sizes.
-        let adapter = MemoryConfig {
-            slots: 0,
-            units: 0,
-            unit_dim: 0,
-            key_dim: 0,
-            kind: Kind::Adapter,
-            adapter_rank: 997,
-            ..cfg()
-        };
+        let adapter = MemoryConfig::adapter(cfg().layers, cfg().hidden, 997);
         assert!(adapter.check(30).is_ok());
         assert_eq!(adapter.chunks(), 0);
         let (mut no_rank, mut slots, mut ranked) = (adapter.clone(), adapter.clone(), cfg());
@@ -314,15 +321,7 @@ mod unit_tests {
     fn the_adapter_has_about_the_memorys_parameters() {
         // SmolLM2-135M (D = 576), the configs' S = 8, a = 64: the memory has 1 149 120
         // parameters a layer; the adapter of rank 997 has 2·576·997 + 997 = 1 149 541.
-        let adapter = MemoryConfig {
-            slots: 0,
-            units: 0,
-            unit_dim: 0,
-            key_dim: 0,
-            kind: Kind::Adapter,
-            adapter_rank: 997,
-            ..cfg()
-        };
+        let adapter = MemoryConfig::adapter(cfg().layers, cfg().hidden, 997);
         assert_eq!(cfg().parameters_per_layer(), 1_149_120);
         assert_eq!(adapter.parameters_per_layer(), 1_149_541);
         assert!(adapter.tensors().iter().all(|(n, _)| n != "book"));

@@ -89,15 +89,8 @@ pub(crate) fn tiny_cfg() -> MemoryConfig {
 
 /// The tiny model's adapter at the same layers.
 pub(crate) fn tiny_adapter_cfg() -> MemoryConfig {
-    MemoryConfig {
-        slots: 0,
-        units: 0,
-        unit_dim: 0,
-        key_dim: 0,
-        kind: crate::memory::Kind::Adapter,
-        adapter_rank: 12,
-        ..tiny_cfg()
-    }
+    let c = tiny_cfg();
+    MemoryConfig::adapter(c.layers, c.hidden, 12)
 }
 
 /// Init weights with the zero tensors (w_o, g_o, b_o, b_up) made random, so that the
