@@ -183,6 +183,11 @@ enum Command {
         verbose: bool,
         #[arg(long, default_value_t = 2)]
         threads: usize,
+        /// Runtimes planning at once, each on --threads threads, taking the next problem
+        /// as they finish (a many-core machine scores a split that many times faster; the
+        /// figures do not depend on it).
+        #[arg(long, default_value_t = 1)]
+        parallel: usize,
         /// The decoding constraint: none, grammar or applicable.
         #[arg(long, default_value = "none")]
         constrain: String,
@@ -389,6 +394,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             record,
             verbose,
             threads,
+            parallel,
             constrain,
             device,
             jsonl,
@@ -410,24 +416,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
             };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
-            let rows = train::score::score_bundle(&dir, &split, limit, opts, record, &mut |p| {
-                if let Some(w) = lines.as_mut() {
-                    use std::io::Write;
-                    let line = serde_json::to_string(p).unwrap_or_default();
-                    // A line that cannot be written is lost, not the run.
-                    let _ = writeln!(w, "{line}").and_then(|()| w.flush());
-                }
-                if verbose {
-                    eprintln!(
-                        "{} {} ({}/{} executable):\n{}",
-                        p.problem,
-                        if p.success { "SOLVED" } else { "failed" },
-                        p.executable,
-                        p.steps,
-                        p.plan
-                    );
-                }
-            })?;
+            let rows = train::score::score_bundle(
+                &dir,
+                &split,
+                limit,
+                opts,
+                parallel,
+                record,
+                &mut |p| {
+                    if let Some(w) = lines.as_mut() {
+                        use std::io::Write;
+                        let line = serde_json::to_string(p).unwrap_or_default();
+                        // A line that cannot be written is lost, not the run.
+                        let _ = writeln!(w, "{line}").and_then(|()| w.flush());
+                    }
+                    if verbose {
+                        eprintln!(
+                            "{} {} ({}/{} executable):\n{}",
+                            p.problem,
+                            if p.success { "SOLVED" } else { "failed" },
+                            p.executable,
+                            p.steps,
+                            p.plan
+                        );
+                    }
+                },
+            )?;
             for r in rows {
                 let s = &r.score;
                 println!(

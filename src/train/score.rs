@@ -5,6 +5,8 @@
 //! and every action from there on counts as not executable).
 
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
 
 use crate::bundle::Manifest;
 use crate::decode::Mode;
@@ -96,10 +98,13 @@ pub struct Split<'a> {
     pub limit: Option<usize>,
 }
 
-/// Plans for every solvable problem of the split from `rt` (the task id is the problem's
-/// index in the folder); `on_problem` sees each result as it comes.
+/// Plans for every solvable problem of the split, the runtimes in `rts` planning at once (one
+/// thread each, taking the next problem as they finish; the task id is the problem's index
+/// in the folder); `on_problem` sees each result as it comes, in the order they finish.
+/// The scores come back in name order, so any number of runtimes gives the same split
+/// score.
 pub fn score_split(
-    rt: &mut Runtime,
+    rts: &mut [Runtime],
     split: Split<'_>,
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<SplitScore, TrainError> {
@@ -107,11 +112,13 @@ pub fn score_split(
     let domain =
         Domain::from_file(&crate::assets::dir().join(split.domain)).map_err(|e| data(&e))?;
     let mut out = SplitScore::default();
+    // (task id, name, problem) of every solvable problem to plan, in name order.
+    let mut jobs = Vec::new();
     for (id, file) in problem_files(split.folder, split.problems)?
         .into_iter()
         .enumerate()
     {
-        if split.limit.is_some_and(|l| out.problems.len() >= l) {
+        if split.limit.is_some_and(|l| jobs.len() >= l) {
             break;
         }
         let name = super::problem_name(split.folder, &file);
@@ -123,11 +130,40 @@ pub fn score_split(
             out.unsolvable.push(name);
             continue;
         }
-        let plan = rt.plan(id as u64, &domain, &p)?;
-        let s = ProblemScore::from_outcome(name, &plan);
-        on_problem(&s);
-        out.problems.push(s);
+        jobs.push((id as u64, name, p));
     }
+    let next = AtomicUsize::new(0);
+    let mut scored: Vec<Option<ProblemScore>> = vec![None; jobs.len()];
+    let (tx, rx) = mpsc::channel();
+    std::thread::scope(|sc| -> Result<(), TrainError> {
+        for rt in rts.iter_mut() {
+            let (tx, jobs, next, domain) = (tx.clone(), &jobs, &next, &domain);
+            sc.spawn(move || {
+                loop {
+                    let at = next.fetch_add(1, Ordering::Relaxed);
+                    let Some((id, name, p)) = jobs.get(at) else {
+                        break;
+                    };
+                    let s = rt
+                        .plan(*id, domain, p)
+                        .map(|o| ProblemScore::from_outcome(name.clone(), &o));
+                    let failed = s.is_err();
+                    if tx.send((at, s)).is_err() || failed {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for (at, s) in rx {
+            // The first error stops every runtime at its next problem.
+            let s = s.inspect_err(|_| next.store(jobs.len(), Ordering::Relaxed))?;
+            on_problem(&s);
+            scored[at] = Some(s);
+        }
+        Ok(())
+    })?;
+    out.problems = scored.into_iter().flatten().collect();
     Ok(out)
 }
 
@@ -141,12 +177,13 @@ pub struct SplitRow {
 
 /// `nesypr score`: greedy plans (the paper's "w/o CP": no banks) from the bundle in
 /// `dir` on the `split` (`test` or `train`) folder of every domain of its training config,
-/// planned by the runtime with `opts`; with `record`, the figures go into the manifest.
+/// planned by `parallel` runtimes with `opts`; with `record`, the figures go into the manifest.
 pub fn score_bundle(
     dir: &Path,
     split: &str,
     limit: Option<usize>,
     opts: RuntimeOptions,
+    parallel: usize,
     record: bool,
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<Vec<SplitRow>, TrainError> {
@@ -160,12 +197,14 @@ pub fn score_bundle(
         Mode::Grammar => suffix.push_str(".grammar"),
         Mode::Applicable => suffix.push_str(".applicable"),
     }
-    let mut rt = Runtime::open(dir, opts)?;
+    let mut rts = (0..parallel.max(1))
+        .map(|_| Runtime::open(dir, opts.clone()))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut rows = Vec::new();
     for d in &cfg.domains {
         let (folder, problems, tag) = d.split(split)?;
         let score = score_split(
-            &mut rt,
+            &mut rts,
             Split {
                 domain: &d.domain,
                 folder,
