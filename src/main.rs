@@ -198,6 +198,10 @@ enum Command {
         /// object a line (a run cut short keeps what it scored).
         #[arg(long)]
         jsonl: Option<PathBuf>,
+        /// The --jsonl file holds an earlier run's lines (of this bundle, split and
+        /// options): keep them, plan only the problems they lack, and append.
+        #[arg(long, requires = "jsonl")]
+        resume: bool,
         /// Tokens a task's part of the prompt may have.
         #[arg(long, default_value_t = 1024)]
         max_task_tokens: usize,
@@ -398,6 +402,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             constrain,
             device,
             jsonl,
+            resume,
             max_task_tokens,
         } => {
             let opts = runtime::RuntimeOptions {
@@ -410,8 +415,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 max_task_tokens,
                 ..runtime::RuntimeOptions::default()
             };
+            let done = match (&jsonl, resume) {
+                (Some(path), true) => train::score::read_scores(path)?,
+                _ => Vec::new(),
+            };
             let mut lines = match &jsonl {
-                Some(path) => Some(std::io::BufWriter::new(std::fs::File::create(path)?)),
+                Some(path) => Some(std::io::BufWriter::new(
+                    std::fs::OpenOptions::new()
+                        .create(true)
+                        .write(true)
+                        .append(resume)
+                        .truncate(!resume)
+                        .open(path)?,
+                )),
                 None => None,
             };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
@@ -422,6 +438,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 limit,
                 opts,
                 parallel,
+                &done,
                 record,
                 &mut |p| {
                     if let Some(w) = lines.as_mut() {

@@ -102,23 +102,25 @@ pub struct Split<'a> {
 /// thread each, taking the next problem as they finish; the task id is the problem's index
 /// in the folder); `on_problem` sees each result as it comes, in the order they finish.
 /// The scores come back in name order, so any number of runtimes gives the same split
-/// score.
+/// score. A problem scored in `done` (an earlier run's, by name) is taken from there, not
+/// planned again.
 pub fn score_split(
     rts: &mut [Runtime],
     split: Split<'_>,
+    done: &[ProblemScore],
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<SplitScore, TrainError> {
     let data = |e: &dyn std::fmt::Display| TrainError::Data(e.to_string());
     let domain =
         Domain::from_file(&crate::assets::dir().join(split.domain)).map_err(|e| data(&e))?;
     let mut out = SplitScore::default();
-    // (task id, name, problem) of every solvable problem to plan, in name order.
-    let mut jobs = Vec::new();
+    // (task id, name, problem) of every solvable problem, in name order.
+    let mut problems = Vec::new();
     for (id, file) in problem_files(split.folder, split.problems)?
         .into_iter()
         .enumerate()
     {
-        if split.limit.is_some_and(|l| jobs.len() >= l) {
+        if split.limit.is_some_and(|l| problems.len() >= l) {
             break;
         }
         let name = super::problem_name(split.folder, &file);
@@ -130,20 +132,24 @@ pub fn score_split(
             out.unsolvable.push(name);
             continue;
         }
-        jobs.push((id as u64, name, p));
+        problems.push((id as u64, name, p));
     }
+    // Each problem's slot: its earlier score, or planned now (the jobs, by slot).
+    let mut scored: Vec<Option<ProblemScore>> = problems
+        .iter()
+        .map(|(_, name, _)| done.iter().find(|d| &d.problem == name).cloned())
+        .collect();
+    let jobs: Vec<_> = (0..problems.len())
+        .filter(|&at| scored[at].is_none())
+        .collect();
     let next = AtomicUsize::new(0);
-    let mut scored: Vec<Option<ProblemScore>> = vec![None; jobs.len()];
     let (tx, rx) = mpsc::channel();
     std::thread::scope(|sc| -> Result<(), TrainError> {
         for rt in rts.iter_mut() {
-            let (tx, jobs, next, domain) = (tx.clone(), &jobs, &next, &domain);
+            let (tx, jobs, next, problems, domain) = (tx.clone(), &jobs, &next, &problems, &domain);
             sc.spawn(move || {
-                loop {
-                    let at = next.fetch_add(1, Ordering::Relaxed);
-                    let Some((id, name, p)) = jobs.get(at) else {
-                        break;
-                    };
+                while let Some(&at) = jobs.get(next.fetch_add(1, Ordering::Relaxed)) {
+                    let (id, name, p) = &problems[at];
                     let s = rt
                         .plan(*id, domain, p)
                         .map(|o| ProblemScore::from_outcome(name.clone(), &o));
@@ -167,6 +173,36 @@ pub fn score_split(
     Ok(out)
 }
 
+/// The problems an earlier `nesypr score --jsonl FILE` run scored (one JSON object a line),
+/// so that a run cut short can be completed; a missing file is an empty one. A line that
+/// does not read (a torn last line of a killed run included) is an error naming it: cut
+/// the file there to resume.
+pub fn read_scores(path: &Path) -> Result<Vec<ProblemScore>, TrainError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(source) => {
+            return Err(TrainError::Io {
+                path: path.to_path_buf(),
+                source,
+            });
+        }
+    };
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str(l).map_err(|e| {
+                TrainError::Data(format!(
+                    "{}:{}: not a problem's score ({e}); remove the line to resume",
+                    path.display(),
+                    n + 1
+                ))
+            })
+        })
+        .collect()
+}
+
 /// One split's row of `nesypr score`.
 #[derive(Debug, Clone)]
 pub struct SplitRow {
@@ -177,19 +213,29 @@ pub struct SplitRow {
 
 /// `nesypr score`: greedy plans (the paper's "w/o CP": no banks) from the bundle in
 /// `dir` on the `split` (`test` or `train`) folder of every domain of its training config,
-/// planned by `parallel` runtimes with `opts`; with `record`, the figures go into the manifest.
+/// planned by `parallel` runtimes with `opts` (problems in `done` are taken from there); with
+/// `record`, the figures go into the manifest.
 pub fn score_bundle(
     dir: &Path,
     split: &str,
     limit: Option<usize>,
     opts: RuntimeOptions,
     parallel: usize,
+    done: &[ProblemScore],
     record: bool,
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<Vec<SplitRow>, TrainError> {
     let manifest = Manifest::read(dir)?;
     let cfg: TrainConfig = toml::from_str(&manifest.training.config)
         .map_err(|e| TrainError::Data(format!("{}: the training config: {e}", dir.display())))?;
+    if !done.is_empty() && cfg.domains.len() > 1 {
+        return Err(TrainError::Data(format!(
+            "{}: an earlier run's scores name problems by file within their folder, and this \
+             bundle has {} domains whose names may repeat: score it without resuming",
+            dir.display(),
+            cfg.domains.len()
+        )));
+    }
     let mut suffix = if opts.without_memory { ".base" } else { "" }.to_string();
     // Figures under a decoding constraint are recorded under its name.
     match opts.constrain {
@@ -211,6 +257,7 @@ pub fn score_bundle(
                 problems,
                 limit,
             },
+            done,
             on_problem,
         )?;
         rows.push(SplitRow { tag, score });
@@ -261,5 +308,20 @@ mod tests {
         // Garbage after a valid plan is not a success.
         assert_eq!(judge(&t, "go a b\ngo b c\nhello world"), (false, 1, 2, 3));
         assert_eq!(judge(&t, ""), (false, 0, 0, 0));
+    }
+
+    #[test]
+    fn earlier_scores_are_read_back_and_a_torn_line_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.jsonl");
+        assert!(read_scores(&path).unwrap().is_empty());
+        let line = r#"{"problem":"p1.pddl","success":true,"goals_met":1,"goals":1,"steps":2,"executable":2,"plan":"a\nb\n"}"#;
+        std::fs::write(&path, format!("{line}\n\n{line}\n")).unwrap();
+        let got = read_scores(&path).unwrap();
+        assert_eq!(got.len(), 2);
+        assert_eq!((got[0].problem.as_str(), got[0].steps), ("p1.pddl", 2));
+        std::fs::write(&path, format!("{line}\n{{\"problem\":\"p2")).unwrap();
+        let e = read_scores(&path).unwrap_err().to_string();
+        assert!(e.contains("s.jsonl:2:"), "{e}");
     }
 }
