@@ -298,6 +298,14 @@ mod tests {
         assert_eq!(path, gguf);
         assert_eq!(b.manifest, saved);
         assert_eq!(b.weights.tensors(), w.tensors());
+        // Readable by another user (the daemon's service user), as the manifest is.
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = |f: &str| std::fs::metadata(out.join(f)).unwrap().permissions().mode();
+            assert_eq!(mode(MEMORY) & 0o777, 0o644);
+            assert_eq!(mode(MEMORY) & 0o044, mode(MANIFEST) & 0o044);
+        }
     }
 
     #[test]

@@ -341,10 +341,20 @@ fn write_tensors(
             file: path.display().to_string(),
             msg: e.to_string(),
         })?;
-    safetensors::serialize_to_file(views, None, path).map_err(|e| MemoryError::Weights {
+    let err = |msg: String| MemoryError::Weights {
         file: path.display().to_string(),
-        msg: e.to_string(),
-    })
+        msg,
+    };
+    safetensors::serialize_to_file(views, None, path).map_err(|e| err(e.to_string()))?;
+    // safetensors writes through a private temporary file (mode 0600): a bundle trained by
+    // one user must stay readable by the daemon's service user, like any file we write.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
+            .map_err(|e| err(e.to_string()))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
