@@ -432,33 +432,32 @@ fn run(cli: Cli) -> Result<ExitCode> {
             };
             println!("| split | problems | unsolvable left out | CSR % | CGC % | Exe % |");
             println!("| --- | --- | --- | --- | --- | --- |");
-            let rows = train::score::score_bundle(
-                &dir,
-                &split,
+            let job = train::score::ScoreJob {
+                split: &split,
                 limit,
                 opts,
                 parallel,
-                &done,
+                done: &done,
                 record,
-                &mut |p| {
-                    if let Some(w) = lines.as_mut() {
-                        use std::io::Write;
-                        let line = serde_json::to_string(p).unwrap_or_default();
-                        // A line that cannot be written is lost, not the run.
-                        let _ = writeln!(w, "{line}").and_then(|()| w.flush());
-                    }
-                    if verbose {
-                        eprintln!(
-                            "{} {} ({}/{} executable):\n{}",
-                            p.problem,
-                            if p.success { "SOLVED" } else { "failed" },
-                            p.executable,
-                            p.steps,
-                            p.plan
-                        );
-                    }
-                },
-            )?;
+            };
+            let rows = train::score::score_bundle(&dir, job, &mut |p| {
+                if let Some(w) = lines.as_mut() {
+                    use std::io::Write;
+                    let line = serde_json::to_string(p).unwrap_or_default();
+                    // A line that cannot be written is lost, not the run.
+                    let _ = writeln!(w, "{line}").and_then(|()| w.flush());
+                }
+                if verbose {
+                    eprintln!(
+                        "{} {} ({}/{} executable):\n{}",
+                        p.problem,
+                        if p.success { "SOLVED" } else { "failed" },
+                        p.executable,
+                        p.steps,
+                        p.plan
+                    );
+                }
+            })?;
             for r in rows {
                 let s = &r.score;
                 println!(

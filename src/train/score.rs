@@ -211,20 +211,37 @@ pub struct SplitRow {
     pub score: SplitScore,
 }
 
+/// What `nesypr score` scores, and how.
+#[derive(Debug, Clone)]
+pub struct ScoreJob<'a> {
+    /// `test`, `train`, `val` or a named split of the training config.
+    pub split: &'a str,
+    /// At most this many problems per domain.
+    pub limit: Option<usize>,
+    pub opts: RuntimeOptions,
+    /// Runtimes planning at once.
+    pub parallel: usize,
+    /// An earlier run's scores (`read_scores`), taken as they are.
+    pub done: &'a [ProblemScore],
+    /// Write the figures into the manifest.
+    pub record: bool,
+}
+
 /// `nesypr score`: greedy plans (the paper's "w/o CP": no banks) from the bundle in
-/// `dir` on the `split` (`test` or `train`) folder of every domain of its training config,
-/// planned by `parallel` runtimes with `opts` (problems in `done` are taken from there); with
-/// `record`, the figures go into the manifest.
+/// `dir` on the job's split of every domain of its training config.
 pub fn score_bundle(
     dir: &Path,
-    split: &str,
-    limit: Option<usize>,
-    opts: RuntimeOptions,
-    parallel: usize,
-    done: &[ProblemScore],
-    record: bool,
+    job: ScoreJob<'_>,
     on_problem: &mut dyn FnMut(&ProblemScore),
 ) -> Result<Vec<SplitRow>, TrainError> {
+    let ScoreJob {
+        split,
+        limit,
+        opts,
+        parallel,
+        done,
+        record,
+    } = job;
     let manifest = Manifest::read(dir)?;
     let cfg: TrainConfig = toml::from_str(&manifest.training.config)
         .map_err(|e| TrainError::Data(format!("{}: the training config: {e}", dir.display())))?;
