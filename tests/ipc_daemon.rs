@@ -130,9 +130,34 @@ impl Daemon {
     /// SIGTERM, and a clean exit: its node and ports leave with it (a test in an iceoryx2
     /// prefix of its own has nobody else to remove them).
     fn stop(&mut self) {
-        self.signal("TERM");
+        self.stop_with("TERM");
+    }
+
+    /// `sig` (TERM or INT), a clean exit (status 0), and the daemon's word for it.
+    fn stop_with(&mut self, sig: &str) {
+        self.signal(sig);
         let status = self.child.wait().expect("wait");
-        assert!(status.success(), "{status}\n{}", self.log_text());
+        let log = self.log_text();
+        assert!(status.success(), "exit after SIG{sig}: {status}\n{log}");
+        assert!(
+            log.contains("SIGTERM or SIGINT: stopping") && log.contains("stopped"),
+            "{log}"
+        );
+    }
+
+    /// The banks' event number the daemon logged at start.
+    fn bank_seq(&self) -> u64 {
+        let log = self.log_text();
+        log.lines()
+            .find_map(|l| {
+                l.split("bank_seq=")
+                    .nth(1)?
+                    .split_whitespace()
+                    .next()?
+                    .parse()
+                    .ok()
+            })
+            .unwrap_or_else(|| panic!("the daemon logs its banks' event number:\n{log}"))
     }
 
     fn rss_kib(&self) -> u64 {
@@ -417,10 +442,6 @@ fn bad_requests_get_errors_a_full_queue_answers_busy_and_a_dead_client_is_surviv
     d.stop();
     let log = d.log_text();
     assert!(
-        log.contains("SIGTERM or SIGINT: stopping") && log.contains("stopped"),
-        "{log}"
-    );
-    assert!(
         !log.contains('\u{1b}'),
         "a log that is not a terminal has no colour codes:\n{log}"
     );
@@ -464,18 +485,7 @@ fn sigkill_and_restart_keep_every_acknowledged_update_and_clients_carry_on() {
 
     // The restarted daemon holds every acknowledged update; the same client carries on.
     let d = Daemon::start(dir.path(), &instance, extra);
-    let log = d.log_text();
-    let seq = log
-        .lines()
-        .find_map(|l| {
-            l.split("bank_seq=")
-                .nth(1)?
-                .split_whitespace()
-                .next()?
-                .parse::<u64>()
-                .ok()
-        })
-        .unwrap_or_else(|| panic!("the daemon logs its banks' event number:\n{log}"));
+    let seq = d.bank_seq();
     assert!(
         seq == last || seq == last + 1,
         "after SIGKILL the banks are at event {seq}, acknowledged up to {last} (one more may have been in flight)"
@@ -503,23 +513,63 @@ fn sigkill_and_restart_keep_every_acknowledged_update_and_clients_carry_on() {
     d.stop();
     drop(d);
     let d = Daemon::start(dir.path(), &instance, extra);
-    let log = d.log_text();
-    let seq: u64 = log
-        .lines()
-        .find_map(|l| {
-            l.split("bank_seq=")
-                .nth(1)?
-                .split_whitespace()
-                .next()?
-                .parse()
-                .ok()
-        })
-        .expect("bank_seq");
     assert_eq!(
-        seq,
+        d.bank_seq(),
         *all.last().expect("acks"),
         "every acknowledged update is on disk"
     );
+}
+
+/// `nesypr client`, the stand-in perception and executor process, against a real daemon: a
+/// test problem planned, its plan printed, simulated and fed back, the feedback applied.
+/// Then SIGINT (Ctrl-C on a daemon run by hand) stops the daemon as SIGTERM does: exit 0,
+/// banks closed with the acknowledged update on disk, which the next start reads back.
+#[test]
+fn nesypr_client_plans_and_feeds_back_and_sigint_stops_the_daemon_cleanly() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let instance = unique("cli");
+    let mut d = Daemon::start(dir.path(), &instance, "");
+    assert_eq!(d.bank_seq(), 0, "a fresh bank");
+    let problem = nesypr::assets::dir().join("pddlgym/minecraft_test/test_problem0.pddl");
+    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["client", "--instance", &instance, "--feedback", "--domain"])
+        .arg(nesypr::assets::dir().join("pddlgym/minecraft.pddl"))
+        .arg(&problem)
+        .output()
+        .expect("nesypr client");
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{}\n{stdout}\n{stderr}", out.status);
+    assert!(
+        stdout.starts_with(&format!("{}: Planned,", problem.display())),
+        "{stdout}"
+    );
+    let actions = stdout
+        .lines()
+        .filter(|l| l.starts_with("  ") && !l.starts_with("  executed"))
+        .count();
+    assert!(
+        actions > 0,
+        "the plan is printed, one action a line:\n{stdout}"
+    );
+    assert!(stdout.contains("; feedback Applied"), "{stdout}");
+    assert!(
+        stderr.contains("1 sent, 1 planned, ") && stderr.contains(" 1 acknowledged"),
+        "{stderr}"
+    );
+
+    d.stop_with("INT");
+    assert!(
+        d.log_text().contains("feedback_applied: 1"),
+        "{}",
+        d.log_text()
+    );
+    drop(d);
+    let mut d = Daemon::start(dir.path(), &instance, "");
+    assert_eq!(d.bank_seq(), 1, "the acknowledged update survived SIGINT");
+    d.stop();
 }
 
 /// The soak of the issue at test size (the 10,000-request run is `bench/ipc`, recorded in
