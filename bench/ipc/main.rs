@@ -4,12 +4,21 @@
 //! which holds the planning): what the shared memory, the two wake-ups and, for planned
 //! requests, the hand-over between the daemon's threads add.
 //!
+//! The control: a bare iceoryx2 server (this binary re-run with NESYPR_BENCH_IPC_BARE set)
+//! with the daemon's services, payloads and waiting that answers every request at once. Its
+//! requests are interleaved with the daemon's, in turns of `TURN`, so that both see the same
+//! box: what this machine charges for any iceoryx2 round trip with event-based waiting
+//! (after idle, mostly the wake-ups of sleeping processes), against which the daemon's own
+//! share is read ("our share": daemon overhead minus bare round trip, at p50).
+//!
 //! `cargo bench --bench ipc -- [--refused N] [--idle N] [--planned N] [--soak N]
-//! [--clients N] [--plan-every N] [--threads N] [--out FILE]` (defaults 2000, 50, 20,
-//! 10000, 4, 100, and the daemon's runtime on 2 threads):
+//! [--clients N] [--plan-every N] [--threads N] [--conditions] [--out FILE]` (defaults 2000,
+//! 50, 20, 10000, 4, 100, and the daemon's runtime on 2 threads):
 //! 1. `--refused` unknown-domain requests from one client, back to back, answered by the IPC
 //!    thread; then `--idle` more after each pause of 1, 10, 100 and 1000 ms (at 1 s both
-//!    processes are asleep, as around a plan);
+//!    processes are asleep, as around a plan); as many to the bare server, interleaved;
+//!    with `--conditions` these rows again with every vCPU kept busy by a nice-19 spinner
+//!    (no vCPU halts, so what is left after idle is not the halted vCPU's wake-up);
 //! 2. `--planned` planned requests (the smallest real task, one plan token) from one client,
 //!    which sleeps through the plan and is woken by the planner thread;
 //! 3. the soak: `--clients` client processes (this binary re-run with NESYPR_BENCH_IPC
@@ -28,6 +37,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use iceoryx2::prelude::{
+    BackpressureStrategy, CallbackProgression, NodeBuilder, WaitSetBuilder, ipc_threadsafe,
+};
+use nesypr::ipc::payload::zero_in_place;
+use nesypr::ipc::services::{Limits, RESPONSE_SENT, Services, quiet_iceoryx2};
 use nesypr::ipc::{Client, Status, Task};
 
 const TIMEOUT: Duration = Duration::from_secs(600);
@@ -41,6 +55,12 @@ const IDLE: [Duration; 4] = [
 ];
 /// Set in a soak client process: `INSTANCE FIRST_ID COUNT PLAN_EVERY`.
 const ROLE: &str = "NESYPR_BENCH_IPC";
+/// Set in the bare server process: `INSTANCE`.
+const BARE: &str = "NESYPR_BENCH_IPC_BARE";
+/// Requests to one server before the other's turn: short, so that the daemon and the bare
+/// server see the same box conditions, and more than one, so that back-to-back requests
+/// find their server awake from the one before, as in a run without the control.
+const TURN: usize = 10;
 
 /// The smallest real task: two squares, move to the other one (a prompt of a few dozen
 /// tokens, so that the plan costs little beside the IPC).
@@ -124,6 +144,110 @@ fn overheads(
         .collect()
 }
 
+/// `n` requests to the daemon and `n` to the bare server, in turns of `TURN`, each after
+/// `pause`: the daemon's overheads and the bare round trips (less the bare server's own
+/// handling, zeroing the answer: a fraction of a microsecond).
+fn interleaved(
+    daemon: &Client,
+    bare: &Client,
+    n: usize,
+    task: &Task,
+    first: u64,
+    pause: Duration,
+) -> (Vec<Duration>, Vec<Duration>) {
+    let (mut d, mut b) = (Vec::new(), Vec::new());
+    for start in (0..n).step_by(TURN) {
+        let (k, id) = (TURN.min(n - start), first + start as u64);
+        d.extend(overheads(daemon, k, task, Status::UnknownDomain, id, pause));
+        // The bare server's zeroed answer reads as `Planned`, with no text.
+        b.extend(overheads(bare, k, task, Status::Planned, id, pause));
+    }
+    (d, b)
+}
+
+/// A report row: `kind`'s overheads, and for the rows with the control the bare round trips
+/// beside them and our share (daemon minus bare) at p50.
+fn row(kind: &str, v: &mut [Duration], bare: Option<&mut [Duration]>) -> String {
+    let (p50, p99, max) = quantiles(v);
+    let control = bare.map_or_else(
+        || "– | – | –".to_string(),
+        |b| {
+            let (b50, b99, _) = quantiles(b);
+            format!("{b50:.1} | {b99:.1} | {:.1}", p50 - b50)
+        },
+    );
+    format!(
+        "| {} | {kind} | {p50:.1} | {p99:.1} | {max:.1} | {control} |",
+        v.len()
+    )
+}
+
+/// The control server: the daemon's services with its payloads (`Services::create`), its
+/// service variant, and its waiting (a `WaitSet` on the `<instance>/daemon` listener, the
+/// answer announced on `<instance>/clients`), but no work: every request is answered at
+/// once with a zeroed response, on the thread that woke. Runs until SIGTERM.
+fn bare_server(instance: &str) {
+    type S = ipc_threadsafe::Service;
+    quiet_iceoryx2();
+    let node = NodeBuilder::new().create::<S>().expect("node");
+    let limits = Limits {
+        max_clients: 2,
+        requests_per_client: 1,
+    };
+    let svc = Services::create(&node, instance, limits).expect("services");
+    let server = svc
+        .plan
+        .server_builder()
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .expect("server");
+    let listener = svc.daemon.listener_builder().create().expect("listener");
+    let notify = svc.clients.notifier_builder().create().expect("notifier");
+    let waitset = WaitSetBuilder::new().create::<S>().expect("wait set");
+    let _woken = waitset.attach_notification(&listener).expect("attach");
+    waitset
+        .wait_and_process(|_| {
+            listener.try_wait(|_| {}).expect("listener");
+            while let Some(active) = server.receive().expect("receive") {
+                let received = Instant::now();
+                let mut r = active.loan_uninit().expect("loan");
+                let p = zero_in_place(r.payload_mut());
+                p.task_id = active.payload().task_id;
+                p.handled_ns = received.elapsed().as_nanos() as u64;
+                // SAFETY: zero_in_place initialized the payload.
+                unsafe { r.assume_init() }.send().expect("send");
+                notify
+                    .notify_with_custom_event_id(RESPONSE_SENT)
+                    .expect("notify");
+            }
+            CallbackProgression::Continue
+        })
+        .expect("wait set");
+}
+
+/// One spinner per vCPU at nice 19: no vCPU halts while they run (on this Firecracker guest
+/// an idle vCPU halts to the host, and waking it is part of what an idle box measures;
+/// bench/results/ipc.md, session 4 run 4), and any other process preempts them.
+fn spinners() -> Vec<Child> {
+    let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+    (0..n)
+        .map(|_| {
+            Command::new("nice")
+                .args(["-n", "19", "sh", "-c", "while :; do :; done"])
+                .spawn()
+                .expect("spinner")
+        })
+        .collect()
+}
+
+/// SIGTERM, and the exit status.
+fn terminate(mut child: Child) -> std::process::ExitStatus {
+    let _ = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status();
+    child.wait().expect("wait")
+}
+
 /// A soak client process: `count` requests, one line `reply SENT GOT STATUS OVERHEAD_NS
 /// KIND` each (`KIND` 0 for planned, 1 for refused), then `done`.
 fn soak_client(spec: &str) {
@@ -201,6 +325,10 @@ fn main() {
         soak_client(&spec);
         return;
     }
+    if let Ok(instance) = std::env::var(BARE) {
+        bare_server(&instance);
+        return;
+    }
     let refused = arg("--refused", 2000);
     let idle = arg("--idle", 50);
     let planned = arg("--planned", 20);
@@ -223,13 +351,19 @@ fn main() {
     .expect("config");
     let load_before = load();
     let t_start = utc_now();
-    let mut daemon: Child = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+    let daemon: Child = Command::new(env!("CARGO_BIN_EXE_nesypr"))
         .args(["serve", "--config"])
         .arg(&cfg)
         .stderr(std::fs::File::create(dir.path().join("serve.log")).expect("log"))
         .spawn()
         .expect("nesypr serve");
     let c = Client::connect_wait(&instance, TIMEOUT).expect("daemon up");
+    let bare_instance = format!("{instance}-bare");
+    let bare_server = Command::new(std::env::current_exe().expect("exe"))
+        .env(BARE, &bare_instance)
+        .spawn()
+        .expect("bare server");
+    let bare = Client::connect_wait(&bare_instance, TIMEOUT).expect("bare server up");
     let mut unknown = tiny();
     unknown.domain = "sokoban".into();
 
@@ -239,28 +373,34 @@ fn main() {
         report.push_str(&s);
         report.push('\n');
     };
-    line("| requests | kind | overhead p50 µs | p99 µs | max µs |".into());
-    line("| --- | --- | --- | --- | --- |".into());
-    let mut v = overheads(
-        &c,
-        refused,
-        &unknown,
-        Status::UnknownDomain,
-        1,
-        Duration::ZERO,
-    );
-    let (p50, p99, max) = quantiles(&mut v);
-    line(format!(
-        "| {refused} | refused by the IPC thread (unknown domain), back to back | {p50:.1} | {p99:.1} | {max:.1} |"
-    ));
-    for (k, pause) in IDLE.into_iter().enumerate() {
-        let first = 500_000 + 10_000 * k as u64;
-        let mut v = overheads(&c, idle, &unknown, Status::UnknownDomain, first, pause);
-        let (p50, p99, max) = quantiles(&mut v);
-        line(format!(
-            "| {idle} | refused by the IPC thread, each after {} ms idle | {p50:.1} | {p99:.1} | {max:.1} |",
-            pause.as_millis()
+    line("| requests | kind | overhead p50 µs | p99 µs | max µs | bare iceoryx2 p50 µs | bare p99 µs | our share p50 µs |".into());
+    line("| --- | --- | --- | --- | --- | --- | --- | --- |".into());
+    let busy_too = std::env::args().any(|a| a == "--conditions");
+    for busy in [false, true].into_iter().take(1 + usize::from(busy_too)) {
+        let spinning = if busy { spinners() } else { Vec::new() };
+        let under = if busy { ", both vCPUs busy" } else { "" };
+        let (mut d, mut b) = interleaved(&c, &bare, refused, &unknown, 1, Duration::ZERO);
+        line(row(
+            &format!("refused by the IPC thread (unknown domain), back to back{under}"),
+            &mut d,
+            Some(&mut b),
         ));
+        for (k, pause) in IDLE.into_iter().enumerate() {
+            let first = 500_000 + 10_000 * k as u64;
+            let (mut d, mut b) = interleaved(&c, &bare, idle, &unknown, first, pause);
+            line(row(
+                &format!(
+                    "refused by the IPC thread, each after {} ms idle{under}",
+                    pause.as_millis()
+                ),
+                &mut d,
+                Some(&mut b),
+            ));
+        }
+        for mut spinner in spinning {
+            let _ = spinner.kill();
+            let _ = spinner.wait();
+        }
     }
     let t0 = Instant::now();
     let mut v = overheads(
@@ -272,10 +412,10 @@ fn main() {
         Duration::ZERO,
     );
     let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64;
-    let (p50, p99, max) = quantiles(&mut v);
-    line(format!(
-        "| {planned} | planned (1 plan token, {:.0} ms a plan) | {p50:.1} | {p99:.1} | {max:.1} |",
-        per_plan * 1e3
+    line(row(
+        &format!("planned (1 plan token, {:.0} ms a plan)", per_plan * 1e3),
+        &mut v,
+        None,
     ));
 
     // The soak.
@@ -352,15 +492,15 @@ fn main() {
     let rss1 = rss_kib(pid);
     let peak = peak.load(Ordering::Relaxed).max(rss1);
     let sent = each * clients;
-    let (p50, p99, max) = quantiles(&mut over_refused);
-    line(format!(
-        "| {} | soak, {clients} client processes: refused (unknown domain, malformed) | {p50:.1} | {p99:.1} | {max:.1} |",
-        over_refused.len()
+    line(row(
+        &format!("soak, {clients} client processes: refused (unknown domain, malformed)"),
+        &mut over_refused,
+        None,
     ));
-    let (p50, p99, max) = quantiles(&mut over_planned);
-    line(format!(
-        "| {} | soak, {clients} client processes: planned or busy | {p50:.1} | {p99:.1} | {max:.1} |",
-        over_planned.len()
+    line(row(
+        &format!("soak, {clients} client processes: planned or busy"),
+        &mut over_planned,
+        None,
     ));
     line(String::new());
     let growth = |to: u64| (to as f64 / rss0.max(1) as f64 - 1.0) * 100.0;
@@ -377,11 +517,11 @@ fn main() {
     ));
     assert_eq!(answered, sent, "every request answered");
 
-    let _ = Command::new("kill")
-        .args(["-TERM", &pid.to_string()])
-        .status();
-    let status = daemon.wait().expect("daemon");
-    line(format!("Daemon exit after SIGTERM: {status}."));
+    line(format!(
+        "Daemon exit after SIGTERM: {}; bare server: {}.",
+        terminate(daemon),
+        terminate(bare_server)
+    ));
     line(String::new());
     line(format!(
         "Machine: {}, {} cores; load average {load_before} before, {} after. Commit {}, started {t_start}.",
