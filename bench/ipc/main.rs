@@ -9,7 +9,9 @@
 //! requests are interleaved with the daemon's, in turns of `TURN`, so that both see the same
 //! box: what this machine charges for any iceoryx2 round trip with event-based waiting
 //! (after idle, mostly the wake-ups of sleeping processes), against which the daemon's own
-//! share is read ("our share": daemon overhead minus bare round trip, at p50).
+//! share is read ("our share": daemon overhead minus bare round trip, at p50). The planned
+//! requests have a control of their own: a second bare server that answers each request
+//! after `PLAN_LIKE` asleep, so that its client sleeps through the wait as through a plan.
 //!
 //! `cargo bench --bench ipc -- [--refused N] [--idle N] [--planned N] [--soak N]
 //! [--clients N] [--plan-every N] [--threads N] [--conditions] [--out FILE]` (defaults 2000,
@@ -20,7 +22,8 @@
 //!    with `--conditions` these rows again with every vCPU kept busy by a nice-19 spinner
 //!    (no vCPU halts, so what is left after idle is not the halted vCPU's wake-up);
 //! 2. `--planned` planned requests (the smallest real task, one plan token) from one client,
-//!    which sleeps through the plan and is woken by the planner thread;
+//!    which sleeps through the plan and is woken by the planner thread; as many to the
+//!    second bare server, interleaved;
 //! 3. the soak: `--clients` client processes (this binary re-run with NESYPR_BENCH_IPC
 //!    set) send `--soak` requests in all, each of them every `--plan-every`th request a
 //!    planned one and the others unknown-domain and malformed ones by turns; every request
@@ -55,8 +58,12 @@ const IDLE: [Duration; 4] = [
 ];
 /// Set in a soak client process: `INSTANCE FIRST_ID COUNT PLAN_EVERY`.
 const ROLE: &str = "NESYPR_BENCH_IPC";
-/// Set in the bare server process: `INSTANCE`.
+/// Set in a bare server process: `INSTANCE DELAY_MS`.
 const BARE: &str = "NESYPR_BENCH_IPC_BARE";
+/// How long the planned requests' bare server waits before it answers: about a plan of the
+/// bench's task on the build box, and past the 100 ms from which the wake-up cost no longer
+/// grows (bench/results/ipc.md, session 4).
+const PLAN_LIKE: Duration = Duration::from_millis(250);
 /// Requests to one server before the other's turn: short, so that the daemon and the bare
 /// server see the same box conditions, and more than one, so that back-to-back requests
 /// find their server awake from the one before, as in a run without the control.
@@ -144,21 +151,21 @@ fn overheads(
         .collect()
 }
 
-/// `n` requests to the daemon and `n` to the bare server, in turns of `TURN`, each after
-/// `pause`: the daemon's overheads and the bare round trips (less the bare server's own
-/// handling, zeroing the answer: a fraction of a microsecond).
+/// `n` requests to the daemon (each answered `expect`) and `n` to the bare server, in turns
+/// of `TURN`, each after `pause`: the daemon's overheads and the bare round trips (less the
+/// bare server's own handling: its wait, and zeroing the answer).
 fn interleaved(
     daemon: &Client,
     bare: &Client,
     n: usize,
-    task: &Task,
+    (task, expect): (&Task, Status),
     first: u64,
     pause: Duration,
 ) -> (Vec<Duration>, Vec<Duration>) {
     let (mut d, mut b) = (Vec::new(), Vec::new());
     for start in (0..n).step_by(TURN) {
         let (k, id) = (TURN.min(n - start), first + start as u64);
-        d.extend(overheads(daemon, k, task, Status::UnknownDomain, id, pause));
+        d.extend(overheads(daemon, k, task, expect, id, pause));
         // The bare server's zeroed answer reads as `Planned`, with no text.
         b.extend(overheads(bare, k, task, Status::Planned, id, pause));
     }
@@ -185,9 +192,14 @@ fn row(kind: &str, v: &mut [Duration], bare: Option<&mut [Duration]>) -> String 
 /// The control server: the daemon's services with its payloads (`Services::create`), its
 /// service variant, and its waiting (a `WaitSet` on the `<instance>/daemon` listener, the
 /// answer announced on `<instance>/clients`), but no work: every request is answered at
-/// once with a zeroed response, on the thread that woke. Runs until SIGTERM.
-fn bare_server(instance: &str) {
+/// once (or after `delay` asleep) with a zeroed response, on the thread that woke. Runs
+/// until SIGTERM.
+fn bare_server(spec: &str) {
     type S = ipc_threadsafe::Service;
+    let (instance, delay) = spec
+        .split_once(' ')
+        .and_then(|(i, ms)| Some((i, Duration::from_millis(ms.parse().ok()?))))
+        .unwrap_or_else(|| panic!("{BARE}={spec}: expected INSTANCE DELAY_MS"));
     quiet_iceoryx2();
     let node = NodeBuilder::new().create::<S>().expect("node");
     let limits = Limits {
@@ -210,6 +222,7 @@ fn bare_server(instance: &str) {
             listener.try_wait(|_| {}).expect("listener");
             while let Some(active) = server.receive().expect("receive") {
                 let received = Instant::now();
+                std::thread::sleep(delay);
                 let mut r = active.loan_uninit().expect("loan");
                 let p = zero_in_place(r.payload_mut());
                 p.task_id = active.payload().task_id;
@@ -238,6 +251,16 @@ fn spinners() -> Vec<Child> {
                 .expect("spinner")
         })
         .collect()
+}
+
+/// A bare server process on `instance` answering after `delay`, and a client of it.
+fn start_bare(instance: &str, delay: Duration) -> (Child, Client) {
+    let server = Command::new(std::env::current_exe().expect("exe"))
+        .env(BARE, format!("{instance} {}", delay.as_millis()))
+        .spawn()
+        .expect("bare server");
+    let client = Client::connect_wait(instance, TIMEOUT).expect("bare server up");
+    (server, client)
 }
 
 /// SIGTERM, and the exit status.
@@ -325,8 +348,8 @@ fn main() {
         soak_client(&spec);
         return;
     }
-    if let Ok(instance) = std::env::var(BARE) {
-        bare_server(&instance);
+    if let Ok(spec) = std::env::var(BARE) {
+        bare_server(&spec);
         return;
     }
     let refused = arg("--refused", 2000);
@@ -358,12 +381,8 @@ fn main() {
         .spawn()
         .expect("nesypr serve");
     let c = Client::connect_wait(&instance, TIMEOUT).expect("daemon up");
-    let bare_instance = format!("{instance}-bare");
-    let bare_server = Command::new(std::env::current_exe().expect("exe"))
-        .env(BARE, &bare_instance)
-        .spawn()
-        .expect("bare server");
-    let bare = Client::connect_wait(&bare_instance, TIMEOUT).expect("bare server up");
+    let (bare_server, bare) = start_bare(&format!("{instance}-bare"), Duration::ZERO);
+    let (slow_server, slow) = start_bare(&format!("{instance}-slow"), PLAN_LIKE);
     let mut unknown = tiny();
     unknown.domain = "sokoban".into();
 
@@ -379,7 +398,8 @@ fn main() {
     for busy in [false, true].into_iter().take(1 + usize::from(busy_too)) {
         let spinning = if busy { spinners() } else { Vec::new() };
         let under = if busy { ", both vCPUs busy" } else { "" };
-        let (mut d, mut b) = interleaved(&c, &bare, refused, &unknown, 1, Duration::ZERO);
+        let refusal = (&unknown, Status::UnknownDomain);
+        let (mut d, mut b) = interleaved(&c, &bare, refused, refusal, 1, Duration::ZERO);
         line(row(
             &format!("refused by the IPC thread (unknown domain), back to back{under}"),
             &mut d,
@@ -387,7 +407,7 @@ fn main() {
         ));
         for (k, pause) in IDLE.into_iter().enumerate() {
             let first = 500_000 + 10_000 * k as u64;
-            let (mut d, mut b) = interleaved(&c, &bare, idle, &unknown, first, pause);
+            let (mut d, mut b) = interleaved(&c, &bare, idle, refusal, first, pause);
             line(row(
                 &format!(
                     "refused by the IPC thread, each after {} ms idle{under}",
@@ -403,19 +423,24 @@ fn main() {
         }
     }
     let t0 = Instant::now();
-    let mut v = overheads(
+    let task = tiny();
+    let (mut v, mut b) = interleaved(
         &c,
+        &slow,
         planned,
-        &tiny(),
-        Status::Planned,
+        (&task, Status::Planned),
         1_000_000,
         Duration::ZERO,
     );
-    let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64;
+    let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64 - PLAN_LIKE.as_secs_f64();
     line(row(
-        &format!("planned (1 plan token, {:.0} ms a plan)", per_plan * 1e3),
+        &format!(
+            "planned (1 plan token, {:.0} ms a plan; bare: answered after {} ms)",
+            per_plan * 1e3,
+            PLAN_LIKE.as_millis()
+        ),
         &mut v,
-        None,
+        Some(&mut b),
     ));
 
     // The soak.
@@ -518,9 +543,10 @@ fn main() {
     assert_eq!(answered, sent, "every request answered");
 
     line(format!(
-        "Daemon exit after SIGTERM: {}; bare server: {}.",
+        "Daemon exit after SIGTERM: {}; bare servers: {}, {}.",
         terminate(daemon),
-        terminate(bare_server)
+        terminate(bare_server),
+        terminate(slow_server)
     ));
     line(String::new());
     line(format!(
