@@ -10,8 +10,10 @@
 //! box: what this machine charges for any iceoryx2 round trip with event-based waiting
 //! (after idle, mostly the wake-ups of sleeping processes), against which the daemon's own
 //! share is read ("our share": daemon overhead minus bare round trip, at p50). The planned
-//! requests have a control of their own: a second bare server that answers each request
-//! after `PLAN_LIKE` asleep, so that its client sleeps through the wait as through a plan.
+//! requests have controls of their own: a second bare server that answers each request
+//! after `PLAN_LIKE` asleep, so that its client sleeps through the wait as through a plan,
+//! and a third that spends `PLAN_LIKE` streaming through a buffer the size of the model's
+//! weights, as a plan does (its vCPU busy, the caches and TLB refilled when it answers).
 //!
 //! `cargo bench --bench ipc -- [--refused N] [--idle N] [--planned N] [--soak N]
 //! [--clients N] [--plan-every N] [--threads N] [--conditions] [--out FILE]` (defaults 2000,
@@ -58,12 +60,15 @@ const IDLE: [Duration; 4] = [
 ];
 /// Set in a soak client process: `INSTANCE FIRST_ID COUNT PLAN_EVERY`.
 const ROLE: &str = "NESYPR_BENCH_IPC";
-/// Set in a bare server process: `INSTANCE DELAY_MS`.
+/// Set in a bare server process: `INSTANCE DELAY_MS sleep|work`.
 const BARE: &str = "NESYPR_BENCH_IPC_BARE";
 /// How long the planned requests' bare server waits before it answers: about a plan of the
 /// bench's task on the build box, and past the 100 ms from which the wake-up cost no longer
 /// grows (bench/results/ipc.md, session 4).
 const PLAN_LIKE: Duration = Duration::from_millis(250);
+/// The working control's buffer: about the default GGUF's weights (98 MB), which a plan
+/// streams through at every token.
+const WORK_BYTES: usize = 96 << 20;
 /// Requests to one server before the other's turn: short, so that the daemon and the bare
 /// server see the same box conditions, and more than one, so that back-to-back requests
 /// find their server awake from the one before, as in a run without the control.
@@ -192,14 +197,23 @@ fn row(kind: &str, v: &mut [Duration], bare: Option<&mut [Duration]>) -> String 
 /// The control server: the daemon's services with its payloads (`Services::create`), its
 /// service variant, and its waiting (a `WaitSet` on the `<instance>/daemon` listener, the
 /// answer announced on `<instance>/clients`), but no work: every request is answered at
-/// once (or after `delay` asleep) with a zeroed response, on the thread that woke. Runs
-/// until SIGTERM.
+/// once (or after `delay` asleep, or working through `WORK_BYTES` of memory) with a zeroed
+/// response, on the thread that woke. Runs until SIGTERM.
 fn bare_server(spec: &str) {
     type S = ipc_threadsafe::Service;
-    let (instance, delay) = spec
-        .split_once(' ')
-        .and_then(|(i, ms)| Some((i, Duration::from_millis(ms.parse().ok()?))))
-        .unwrap_or_else(|| panic!("{BARE}={spec}: expected INSTANCE DELAY_MS"));
+    let f: Vec<&str> = spec.split_whitespace().collect();
+    let (instance, delay, work) = match f[..] {
+        [i, ms, mode @ ("sleep" | "work")] => match ms.parse() {
+            Ok(ms) => (i, Duration::from_millis(ms), mode == "work"),
+            Err(_) => panic!("{BARE}={spec}: DELAY_MS is not a number"),
+        },
+        _ => panic!("{BARE}={spec}: expected INSTANCE DELAY_MS sleep|work"),
+    };
+    let weights = if work {
+        vec![1u8; WORK_BYTES]
+    } else {
+        Vec::new()
+    };
     quiet_iceoryx2();
     let node = NodeBuilder::new().create::<S>().expect("node");
     let limits = Limits {
@@ -222,7 +236,11 @@ fn bare_server(spec: &str) {
             listener.try_wait(|_| {}).expect("listener");
             while let Some(active) = server.receive().expect("receive") {
                 let received = Instant::now();
-                std::thread::sleep(delay);
+                if work {
+                    stream_through(&weights, delay);
+                } else {
+                    std::thread::sleep(delay);
+                }
                 let mut r = active.loan_uninit().expect("loan");
                 let p = zero_in_place(r.payload_mut());
                 p.task_id = active.payload().task_id;
@@ -236,6 +254,16 @@ fn bare_server(spec: &str) {
             CallbackProgression::Continue
         })
         .expect("wait set");
+}
+
+/// Reads `buf` a cache line at a time, over and over, for `how_long`.
+fn stream_through(buf: &[u8], how_long: Duration) {
+    let t = Instant::now();
+    let mut sum = 0u64;
+    while t.elapsed() < how_long {
+        sum += buf.iter().step_by(64).map(|&b| u64::from(b)).sum::<u64>();
+    }
+    std::hint::black_box(sum);
 }
 
 /// One spinner per vCPU at nice 19: no vCPU halts while they run (on this Firecracker guest
@@ -253,10 +281,11 @@ fn spinners() -> Vec<Child> {
         .collect()
 }
 
-/// A bare server process on `instance` answering after `delay`, and a client of it.
-fn start_bare(instance: &str, delay: Duration) -> (Child, Client) {
+/// A bare server process on `instance` answering after `delay` (`mode`: `sleep` or `work`),
+/// and a client of it.
+fn start_bare(instance: &str, delay: Duration, mode: &str) -> (Child, Client) {
     let server = Command::new(std::env::current_exe().expect("exe"))
-        .env(BARE, format!("{instance} {}", delay.as_millis()))
+        .env(BARE, format!("{instance} {} {mode}", delay.as_millis()))
         .spawn()
         .expect("bare server");
     let client = Client::connect_wait(instance, TIMEOUT).expect("bare server up");
@@ -381,8 +410,9 @@ fn main() {
         .spawn()
         .expect("nesypr serve");
     let c = Client::connect_wait(&instance, TIMEOUT).expect("daemon up");
-    let (bare_server, bare) = start_bare(&format!("{instance}-bare"), Duration::ZERO);
-    let (slow_server, slow) = start_bare(&format!("{instance}-slow"), PLAN_LIKE);
+    let (bare_server, bare) = start_bare(&format!("{instance}-bare"), Duration::ZERO, "sleep");
+    let (slow_server, slow) = start_bare(&format!("{instance}-slow"), PLAN_LIKE, "sleep");
+    let (work_server, working) = start_bare(&format!("{instance}-work"), PLAN_LIKE, "work");
     let mut unknown = tiny();
     unknown.domain = "sokoban".into();
 
@@ -422,26 +452,31 @@ fn main() {
             let _ = spinner.wait();
         }
     }
-    let t0 = Instant::now();
     let task = tiny();
-    let (mut v, mut b) = interleaved(
-        &c,
-        &slow,
-        planned,
-        (&task, Status::Planned),
-        1_000_000,
-        Duration::ZERO,
-    );
-    let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64 - PLAN_LIKE.as_secs_f64();
-    line(row(
-        &format!(
-            "planned (1 plan token, {:.0} ms a plan; bare: answered after {} ms)",
-            per_plan * 1e3,
-            PLAN_LIKE.as_millis()
-        ),
-        &mut v,
-        Some(&mut b),
-    ));
+    for (first, control, how) in [
+        (1_000_000, &slow, "asleep"),
+        (2_000_000, &working, "streaming through 96 MiB"),
+    ] {
+        let t0 = Instant::now();
+        let (mut v, mut b) = interleaved(
+            &c,
+            control,
+            planned,
+            (&task, Status::Planned),
+            first,
+            Duration::ZERO,
+        );
+        let per_plan = t0.elapsed().as_secs_f64() / planned.max(1) as f64 - PLAN_LIKE.as_secs_f64();
+        line(row(
+            &format!(
+                "planned (1 plan token, {:.0} ms a plan; bare: answered after {} ms {how})",
+                per_plan * 1e3,
+                PLAN_LIKE.as_millis()
+            ),
+            &mut v,
+            Some(&mut b),
+        ));
+    }
 
     // The soak.
     let pid = daemon.id();
@@ -543,10 +578,11 @@ fn main() {
     assert_eq!(answered, sent, "every request answered");
 
     line(format!(
-        "Daemon exit after SIGTERM: {}; bare servers: {}, {}.",
+        "Daemon exit after SIGTERM: {}; bare servers: {}, {}, {}.",
         terminate(daemon),
         terminate(bare_server),
-        terminate(slow_server)
+        terminate(slow_server),
+        terminate(work_server)
     ));
     line(String::new());
     line(format!(
