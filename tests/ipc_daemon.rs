@@ -722,18 +722,21 @@ fn padding_left(cfg: &iceoryx2::prelude::Config, instance: &str) -> usize {
     n
 }
 
-/// The servers the instance's plan service lists.
+/// The servers the instance's plan service lists (none when the service is gone).
 fn plan_servers(cfg: &iceoryx2::prelude::Config, instance: &str) -> usize {
+    use iceoryx2::service::builder::request_response::RequestResponseOpenError;
     use iceoryx2::service::port_factory::PortFactory;
     use nesypr::ipc::payload::{PlanRequest, PlanResponse};
     let name = iceoryx2::prelude::ServiceName::new(&format!("{instance}/plan")).expect("name");
-    observer(cfg)
+    match observer(cfg)
         .service_builder(&name)
         .request_response::<PlanRequest, PlanResponse>()
         .open()
-        .expect("the plan service")
-        .dynamic_config()
-        .number_of_servers()
+    {
+        Ok(plan) => plan.dynamic_config().number_of_servers(),
+        Err(RequestResponseOpenError::DoesNotExist) => 0,
+        Err(e) => panic!("the plan service: {e:?}"),
+    }
 }
 
 /// A child process killed and reaped when dropped, also when a test fails half-way (a
@@ -852,6 +855,12 @@ fn startup_serves_beside_a_dead_daemon_it_cannot_remove() {
     let (dir, cfg) = isolated(&format!("nsyb{}_", std::process::id()));
     let instance = unique("beside");
     let (remover, mut out) = dead_daemon_being_removed(dir.path(), &cfg, &instance);
+    // The stopped remover may already have taken the dead server's port (or the whole plan
+    // service) away: it removes a node's ports and services in the order they are listed,
+    // which varies with the instance's name. The daemon must warn exactly when the dead
+    // server is still listed.
+    let dead_listed = plan_servers(&cfg, &instance);
+    assert!(dead_listed <= 1, "{dead_listed}");
 
     let mut d = Daemon::spawn(dir.path(), &instance, "max_plan_tokens = 1");
     d.wait_serving();
@@ -860,8 +869,12 @@ fn startup_serves_beside_a_dead_daemon_it_cannot_remove() {
         log.contains("cannot remove a dead node") && log.contains("dead_nodes_removed=0 failed=1"),
         "{log}"
     );
-    assert!(log.contains("server of no live daemon"), "{log}");
-    assert_eq!(plan_servers(&cfg, &instance), 2);
+    assert_eq!(
+        log.contains("server of no live daemon"),
+        dead_listed == 1,
+        "dead server listed: {dead_listed}\n{log}"
+    );
+    assert_eq!(plan_servers(&cfg, &instance), dead_listed + 1);
     let (client, lines) = started(
         child("stream", &instance)
             .env(COUNT, "1")
