@@ -44,6 +44,10 @@ struct EvalArgs {
     /// Tokens a plan may have.
     #[arg(long, default_value_t = 128)]
     max_tokens: usize,
+    /// Tokens a task's part of the prompt may have (objects, observation, goal); VirtualHome's
+    /// tasks need up to ~3000, PDDLGym's fit the default.
+    #[arg(long, default_value_t = 1024)]
+    max_task_tokens: usize,
     /// CPU threads of each runtime.
     #[arg(long, default_value_t = 2)]
     threads: usize,
@@ -699,6 +703,7 @@ fn eval_options(a: &EvalArgs, command: String) -> Result<eval::EvalOptions> {
         timeout_s: a.timeout,
         threads: a.threads,
         max_plan_tokens: a.max_tokens,
+        max_task_tokens: a.max_task_tokens,
         device: a.device.clone(),
         dtype: a.dtype.clone(),
     };

@@ -323,6 +323,37 @@ fn nesypr_open_loop_smoke_on_the_minecraft_bundle() {
     assert!(dir.path().join("minecraft/full-applicable.md").is_file());
 }
 
+/// A task whose prompt does not fit the runtime fails its run with an error that names the
+/// flag to raise (VirtualHome's prompts need ~3000 task tokens, more than the default).
+#[test]
+fn a_task_longer_than_max_task_tokens_names_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().to_str().unwrap();
+    let (ok, stdout, stderr) = nesypr_eval(&[
+        "--suite",
+        "minecraft",
+        "--config",
+        "without-cp",
+        "--sets",
+        "test",
+        "--limit",
+        "1",
+        "--seeds",
+        "1",
+        "--max-tokens",
+        "8",
+        "--max-task-tokens",
+        "16",
+        "--out",
+        out,
+    ]);
+    assert!(!ok, "{stdout}");
+    assert!(
+        stderr.contains("this runtime holds 16") && stderr.contains("--max-task-tokens"),
+        "{stderr}"
+    );
+}
+
 /// Runs `nesypr eval ARGS` and returns (success, stdout, stderr).
 fn nesypr_eval(args: &[&str]) -> (bool, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_nesypr"))

@@ -40,6 +40,9 @@ pub enum AgentSpec {
         memoryless: bool,
         threads: usize,
         max_plan_tokens: usize,
+        /// Tokens a task's part of the prompt may have (VirtualHome's need up to ~3000).
+        #[serde(default = "task_tokens")]
+        max_task_tokens: usize,
         /// Where the model runs: `cpu` (our kernels) or `cuda[:N]` (docs/device.md).
         #[serde(default = "cpu")]
         device: String,
@@ -112,6 +115,7 @@ impl AgentSpec {
                 memoryless,
                 threads,
                 max_plan_tokens,
+                max_task_tokens,
                 device,
                 dtype,
             } => {
@@ -140,6 +144,7 @@ impl AgentSpec {
                     without_memory: *without_memory,
                     threads: *threads,
                     max_plan_tokens: *max_plan_tokens,
+                    max_task_tokens: *max_task_tokens,
                     // The closed loop executes one action per observation.
                     max_actions: (mode == Loop::Closed).then_some(1),
                     device: device.parse().map_err(|e| bad(&e))?,
@@ -215,6 +220,10 @@ pub struct Meta {
 
 fn one() -> usize {
     1
+}
+
+fn task_tokens() -> usize {
+    RuntimeOptions::default().max_task_tokens
 }
 
 fn cpu() -> String {
@@ -795,6 +804,7 @@ pub struct AgentArgs {
     pub timeout_s: Option<f64>,
     pub threads: usize,
     pub max_plan_tokens: usize,
+    pub max_task_tokens: usize,
     /// `cpu` or `cuda[:N]`.
     pub device: String,
     pub dtype: String,
@@ -853,6 +863,7 @@ impl AgentSpec {
             memoryless,
             threads: args.threads,
             max_plan_tokens: args.max_plan_tokens,
+            max_task_tokens: args.max_task_tokens,
             device: args.device.clone(),
             dtype: args.dtype.clone(),
         })
@@ -929,6 +940,7 @@ mod tests {
             timeout_s: None,
             threads: 1,
             max_plan_tokens: 16,
+            max_task_tokens: 1024,
             device: "cpu".into(),
             dtype: "f16".into(),
         }

@@ -97,7 +97,8 @@ pub enum RuntimeError {
     UnknownTask { task: TaskId, capacity: usize },
     #[error(
         "task {problem}: its prompt has {tokens} tokens, this runtime holds {max} \
-         (RuntimeOptions::max_task_tokens, or a smaller problem)"
+         (raise it: --max-task-tokens of nesypr score and eval, RuntimeOptions::max_task_tokens; \
+         or send a smaller problem)"
     )]
     TaskTooLong {
         problem: String,
