@@ -14,7 +14,7 @@
 //!
 //! Usage: cargo bench --bench device -- [--device cpu|cuda] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
-//!   [--check] [--bundle DIR] [--out FILE]
+//!   [--check] [--bundle DIR] [--max-task-tokens N] [--out FILE]
 
 mod render;
 
@@ -119,6 +119,8 @@ struct Args {
     check: bool,
     out: Option<PathBuf>,
     bundle: PathBuf,
+    /// The runtime's task-prompt budget (VirtualHome's prompts need up to ~3000 tokens).
+    max_task_tokens: usize,
 }
 
 fn parse() -> Result<Option<Args>> {
@@ -133,6 +135,7 @@ fn parse() -> Result<Option<Args>> {
         check: false,
         out: None,
         bundle: Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minecraft"),
+        max_task_tokens: RuntimeOptions::default().max_task_tokens,
     };
     let mut it = std::env::args().skip(1);
     let mut render: Vec<PathBuf> = Vec::new();
@@ -163,6 +166,7 @@ fn parse() -> Result<Option<Args>> {
             "--check" => a.check = true,
             "--out" => a.out = Some(value()?.into()),
             "--bundle" => a.bundle = value()?.into(),
+            "--max-task-tokens" => a.max_task_tokens = value()?.parse()?,
             "--render" => render.extend(it.by_ref().filter(|f| f != "--bench").map(PathBuf::from)),
             "--bench" => {}
             _ => bail!("unknown flag {flag} (see the doc comment of bench/device/main.rs)"),
@@ -266,6 +270,7 @@ fn runtime(a: &Args, device: Backend, ablation: Ablation) -> Result<Runtime> {
         ablation,
         threads: a.threads,
         max_plan_tokens: MAX_TOKENS,
+        max_task_tokens: a.max_task_tokens,
         device,
         device_dtype: a.dtype,
         ..RuntimeOptions::default()
