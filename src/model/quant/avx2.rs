@@ -21,7 +21,7 @@ pub fn kernels() -> Option<Kernels> {
             |w, x, out| by_rows!(nibbles::<20, false>, w, x, out),
             |w, x, out| by_rows!(bytes, w, x, out),
         ],
-        tiles: None,
+        tiles: Some(super::tile256::tiles()),
     })
 }
 
@@ -35,7 +35,7 @@ pub(super) unsafe fn f16_at(p: *const u8) -> f32 {
 }
 
 #[inline(always)]
-unsafe fn hsum(v: __m256) -> f32 {
+pub(super) unsafe fn hsum(v: __m256) -> f32 {
     // SAFETY: register-only intrinsics, AVX enabled by the caller.
     unsafe {
         let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));

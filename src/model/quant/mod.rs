@@ -9,7 +9,7 @@
 //! reference the SIMD kernels are tested against. Every kernel multiplies one weight row
 //! with up to [`MAX_ROWS`] activation rows at once, so that batched rows (a prefill, the
 //! two contrastive branches) read and widen each weight block once. Where the kernels
-//! have a tiled path (AVX-512 VNNI), a matmul of more rows (a prefill chunk) runs register
+//! have a tiled path (AVX-512 VNNI, AVX2), a matmul of more rows (a prefill chunk) runs register
 //! tiles of several weight rows × several activation rows instead, bit-identical to the
 //! row kernels, so that logits still do not depend on how rows are batched.
 
@@ -41,6 +41,8 @@ mod avx2;
 mod avx512;
 #[cfg(target_arch = "aarch64")]
 mod neon;
+#[cfg(target_arch = "x86_64")]
+mod tile256;
 #[cfg(target_arch = "x86_64")]
 mod tile512;
 
@@ -659,8 +661,8 @@ pub(crate) mod tests {
             }
         }
         #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512bw") {
-            assert!(tiled, "the AVX-512 VNNI kernels have a tiled path");
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            assert!(tiled, "the AVX2 and AVX-512 VNNI kernels have a tiled path");
         }
         let _ = tiled;
     }
