@@ -32,9 +32,13 @@ $(IPC_VENV)/.installed:
 	$(IPC_VENV)/bin/python -m pip install --quiet --disable-pip-version-check iceoryx2==0.10.0
 	touch $@
 
-## Per-plan bench on this CPU (a sample: bench/README.md), the backbone beside llama.cpp,
+## Per-plan bench on this CPU (a sample of each suite with its bundle: bench/README.md), the backbone beside llama.cpp,
 ## then bench/results/plan.md + plan.svg from every recorded per-plan run.
 bench: assets
-	$(CARGO) bench --bench device -- --device cpu --every 9 --out bench/results/plan-cpu-$$(date -u +%Y-%m-%dT%H%MZ).json
+	for s in minecraft rearrangement glibrearrangement virtualhome; do \
+	  t=1024; [ $$s = virtualhome ] && t=3072; \
+	  $(CARGO) bench --bench device -- --device cpu --every 9 --suites $$s --bundle models/$$s \
+	    --max-task-tokens $$t --out bench/results/plan-cpu-$$s-$$(date -u +%Y-%m-%dT%H%MZ).json || exit 1; \
+	done
 	bench/backbone/run
 	$(CARGO) bench --bench device -- --render bench/results/plan-*.json
