@@ -121,8 +121,9 @@ fn step(a: &Args, model: &Model, ids: &[u32], rows: usize) -> Result<()> {
     let cpu_ms = (cpu_seconds().unwrap_or(0.0) - cpu0) * 1e3 / times.len() as f64;
     times.sort_by(f64::total_cmp);
     println!(
-        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"step_rows\":{rows},\"prefix_tokens\":{},\"steps\":{},\"best_ms\":{:.2},\"median_ms\":{:.2},\"cpu_ms\":{cpu_ms:.2}}}",
+        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"tiled\":{},\"threads\":{},\"step_rows\":{rows},\"prefix_tokens\":{},\"steps\":{},\"best_ms\":{:.2},\"median_ms\":{:.2},\"cpu_ms\":{cpu_ms:.2}}}",
         model.kernels().isa(),
+        model.kernels().tiled(),
         a.threads,
         ids.len(),
         times.len(),
@@ -185,8 +186,9 @@ fn main() -> Result<()> {
         out = g.tokens;
     }
     println!(
-        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"threads\":{},\"prompt_tokens\":{},\"generated\":{},\"prefill_tok_s\":{:.1},\"decode_tok_s\":{:.1},\"peak_rss_mb\":{:.1},\"gguf_mb\":{:.1},\"text\":{:?}}}",
+        "{{\"engine\":\"nesypr\",\"kernels\":\"{:?}\",\"tiled\":{},\"threads\":{},\"prompt_tokens\":{},\"generated\":{},\"prefill_tok_s\":{:.1},\"decode_tok_s\":{:.1},\"peak_rss_mb\":{:.1},\"gguf_mb\":{:.1},\"text\":{:?}}}",
         model.kernels().isa(),
+        model.kernels().tiled(),
         a.threads,
         ids.len(),
         out.len(),

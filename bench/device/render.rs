@@ -202,8 +202,12 @@ pub fn render(files: &[PathBuf]) -> Result<()> {
     for (name, s, mem) in PAPER {
         let _ = writeln!(md, "| {name} | {:.0} ms | {mem} |", s * 1e3);
     }
-    for (_, run) in &runs {
-        let all: Vec<f64> = run.rows.iter().map(|r| r.total_s).collect();
+    for (f, run) in &runs {
+        let mut suites: Vec<&str> = run.rows.iter().map(|r| r.suite.as_str()).collect();
+        suites.dedup();
+        let file = f
+            .file_name()
+            .map_or(String::new(), |n| n.to_string_lossy().into_owned());
         for rule in ["greedy", "contrastive"] {
             let t: Vec<f64> = run
                 .rows
@@ -224,12 +228,13 @@ pub fn render(files: &[PathBuf]) -> Result<()> {
             };
             let _ = writeln!(
                 md,
-                "| nesypr, {} ({rule}) | {:.1} ms | {mem} |",
+                "| nesypr, {}, {}, {} ({rule}; `{file}`) | {:.1} ms | {mem} |",
                 run.device,
+                run.machine,
+                suites.join(", "),
                 stats(&t)[1] * 1e3
             );
         }
-        let _ = all;
     }
     md += "\n![per-plan latency](plan.svg)\n";
     for (f, run) in &runs {
