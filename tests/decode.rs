@@ -291,16 +291,25 @@ fn the_decoding_loop_on_the_model() {
     assert!(!greedy.tokens.is_empty());
 
     // Constrained greedy: forced tokens, fewer forward passes than tokens, and a plan of
-    // well-formed (grammar) or executable (applicable) actions.
+    // well-formed (grammar) or executable (applicable) actions. The plan starts with the
+    // first token of an allowed line, so that the model decodes at least one line: at the
+    // root the end token is allowed too, and whether the bare base model prefers it to
+    // every applicable line depends on the kernels' rounding (it does with AVX2's).
     for mode in [Mode::Grammar, Mode::Applicable] {
         let mut c = Constraint::new(&a, &t, mode);
-        let d = run(&m, &tok, &prompt, Rule::Greedy, Some(&mut c), &mut ());
-        let (text, v) = check(&t, &tok, &d);
+        let first = *c.allowed().iter().find(|&&x| x != end).unwrap();
+        c.advance(first).unwrap();
+        let started: Vec<u32> = prompt.iter().copied().chain([first]).collect();
+        let mut d = run(&m, &tok, &started, Rule::Greedy, Some(&mut c), &mut ());
         assert!(
             d.forced > 0,
-            "{mode:?}: no token was forced: {d:?} {text:?}"
+            "{mode:?}: no token was forced: {d:?} {:?}",
+            tok.decode(&d.tokens)
         );
         assert!(d.forwards < d.tokens.len(), "{d:?}");
+        d.tokens.insert(0, first);
+        let (text, v) = check(&t, &tok, &d);
+        assert!(text.contains('\n'), "{mode:?}: no whole line: {text:?}");
         if mode == Mode::Applicable {
             assert!(v.failure.is_none(), "{text}");
         }
