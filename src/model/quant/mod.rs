@@ -35,6 +35,20 @@ macro_rules! by_rows {
     };
 }
 
+/// The [`TileFn`]s of a tiled module, one per weight type (indexed by `WeightType as usize`),
+/// from its `task::<TY>`. SAFETY: a module hands them out only after its kernels' feature
+/// checks found every feature that `task` enables.
+#[cfg(target_arch = "x86_64")]
+macro_rules! tile_fns {
+    ($task:ident) => {
+        [
+            |w, x, kb, at, out| unsafe { $task::<{ WeightType::Q4_0 as u8 }>(w, x, kb, at, out) },
+            |w, x, kb, at, out| unsafe { $task::<{ WeightType::Q4_1 as u8 }>(w, x, kb, at, out) },
+            |w, x, kb, at, out| unsafe { $task::<{ WeightType::Q8_0 as u8 }>(w, x, kb, at, out) },
+        ]
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
@@ -179,6 +193,17 @@ struct Tile {
 
 /// Weight rows of a tiled kernel's register tile.
 const TILE_ROWS: usize = 4;
+
+/// Bytes of a block of the weight type `ty` (`WeightType as u8`, the tiled kernels' const
+/// parameter).
+#[cfg(target_arch = "x86_64")]
+const fn block_bytes_of(ty: u8) -> usize {
+    match ty {
+        t if t == WeightType::Q4_0 as u8 => WeightType::Q4_0.block_bytes(),
+        t if t == WeightType::Q4_1 as u8 => WeightType::Q4_1.block_bytes(),
+        _ => WeightType::Q8_0.block_bytes(),
+    }
+}
 
 /// Weight rows `at.j0..` (`w`: a multiple of [`TILE_ROWS`], `ty` blocks) times
 /// every activation row of `x` (`kb` blocks each, `kb` even), result `(r, j)` written to

@@ -16,22 +16,16 @@ use std::arch::x86_64::*;
 use std::cell::RefCell;
 
 use super::avx2::{f16_at, hsum};
-use super::{ActBlock, SharedOut, TILE_ROWS, Tile, WeightType};
+use super::{ActBlock, SharedOut, TILE_ROWS, Tile, WeightType, block_bytes_of};
 
 /// Activation rows of a register tile: 4 × 2 accumulators and the 8 lanes of one offset
 /// vector.
 const ACT_ROWS: usize = 2;
 
-/// The tiled kernels, one per weight type (indexed by `WeightType as usize`); only handed
-/// out by `avx2::kernels` after its feature checks.
+/// The tiled kernels, one per weight type; only handed out by `avx2::kernels` after its
+/// feature checks (SAFETY of [`tile_fns`]).
 pub(super) fn tiles() -> [super::TileFn; 3] {
-    // SAFETY (all three): chosen only where `avx2::kernels` found every feature that
-    // `task` enables.
-    [
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q4_0 as u8 }>(w, x, kb, at, out) },
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q4_1 as u8 }>(w, x, kb, at, out) },
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q8_0 as u8 }>(w, x, kb, at, out) },
-    ]
+    tile_fns!(task)
 }
 
 /// Four weight rows widened once for all the activation rows of a task. Per block `i` and
@@ -51,19 +45,11 @@ thread_local! {
     static WIDE: RefCell<Wide> = RefCell::new(Wide::default());
 }
 
-const fn block_bytes(ty: u8) -> usize {
-    match ty {
-        t if t == WeightType::Q4_0 as u8 => WeightType::Q4_0.block_bytes(),
-        t if t == WeightType::Q4_1 as u8 => WeightType::Q4_1.block_bytes(),
-        _ => WeightType::Q8_0.block_bytes(),
-    }
-}
-
 /// Weight rows `at.j0..` (`w` holds a multiple of [`TILE_ROWS`] of them) times the
 /// activation rows `at.r0..` (`x`, `kb` blocks each), into `out[r · n + j]`.
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn task<const TY: u8>(w: &[u8], x: &[ActBlock], kb: usize, at: Tile, out: &SharedOut) {
-    let rb = kb * block_bytes(TY);
+    let rb = kb * block_bytes_of(TY);
     assert!(w.len().is_multiple_of(TILE_ROWS * rb) && x.len().is_multiple_of(kb));
     let m = x.len() / kb;
     WIDE.with(|cell| {
@@ -97,7 +83,7 @@ unsafe fn task<const TY: u8>(w: &[u8], x: &[ActBlock], kb: usize, at: Tile, out:
 /// Fills `wide` from 4 consecutive weight rows of `kb` blocks.
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn widen<const TY: u8>(w4: &[u8], kb: usize, wide: &mut Wide) {
-    let bytes = block_bytes(TY);
+    let bytes = block_bytes_of(TY);
     let q8 = TY == WeightType::Q8_0 as u8;
     let q4_0 = TY == WeightType::Q4_0 as u8;
     assert!(w4.len() == TILE_ROWS * kb * bytes);

@@ -19,18 +19,12 @@ use std::cell::RefCell;
 
 use super::avx2::f16_at;
 use super::avx512::{act_pair, nibble_pair, pair, scales};
-use super::{ActBlock, SharedOut, TILE_ROWS, Tile, WeightType};
+use super::{ActBlock, SharedOut, TILE_ROWS, Tile, WeightType, block_bytes_of};
 
-/// The tiled kernels, one per weight type (indexed by `WeightType as usize`); only handed
-/// out by `avx512::kernels` after its feature checks.
+/// The tiled kernels, one per weight type; only handed out by `avx512::kernels` after its
+/// feature checks (SAFETY of [`tile_fns`]).
 pub(super) fn tiles() -> [super::TileFn; 3] {
-    // SAFETY (all three): chosen only where `avx512::kernels` found every feature that
-    // `task` enables.
-    [
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q4_0 as u8 }>(w, x, kb, at, out) },
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q4_1 as u8 }>(w, x, kb, at, out) },
-        |w, x, kb, at, out| unsafe { task::<{ WeightType::Q8_0 as u8 }>(w, x, kb, at, out) },
-    ]
+    tile_fns!(task)
 }
 
 /// Four weight rows widened once for all the activation rows of a task. Per pair of
@@ -55,7 +49,7 @@ thread_local! {
 /// activation rows `at.r0..` (`x`, `kb` blocks each, `kb` even), into `out[r · n + j]`.
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx512vnni,avx2,fma,f16c")]
 unsafe fn task<const TY: u8>(w: &[u8], x: &[ActBlock], kb: usize, at: Tile, out: &SharedOut) {
-    let bytes = block_bytes(TY);
+    let bytes = block_bytes_of(TY);
     let rb = kb * bytes;
     assert!(
         kb.is_multiple_of(2)
@@ -93,18 +87,10 @@ unsafe fn task<const TY: u8>(w: &[u8], x: &[ActBlock], kb: usize, at: Tile, out:
     });
 }
 
-const fn block_bytes(ty: u8) -> usize {
-    match ty {
-        t if t == WeightType::Q4_0 as u8 => WeightType::Q4_0.block_bytes(),
-        t if t == WeightType::Q4_1 as u8 => WeightType::Q4_1.block_bytes(),
-        _ => WeightType::Q8_0.block_bytes(),
-    }
-}
-
 /// Fills `wide` from 4 consecutive weight rows of `kb` blocks (`kb` even).
 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx512vnni,avx2,fma,f16c")]
 unsafe fn widen<const TY: u8>(w4: &[u8], kb: usize, wide: &mut Wide) {
-    let bytes = block_bytes(TY);
+    let bytes = block_bytes_of(TY);
     let q8 = TY == WeightType::Q8_0 as u8;
     let q4_0 = TY == WeightType::Q4_0 as u8;
     let pairs = kb / 2;
