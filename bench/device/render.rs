@@ -203,8 +203,13 @@ pub fn render(files: &[PathBuf]) -> Result<()> {
         let _ = writeln!(md, "| {name} | {:.0} ms | {mem} |", s * 1e3);
     }
     for (f, run) in &runs {
-        let mut suites: Vec<&str> = run.rows.iter().map(|r| r.suite.as_str()).collect();
-        suites.dedup();
+        // The run's suites in first-seen order (its rows go rule by rule, suite by suite).
+        let mut suites: Vec<&str> = Vec::new();
+        for r in &run.rows {
+            if !suites.contains(&r.suite.as_str()) {
+                suites.push(&r.suite);
+            }
+        }
         let file = f
             .file_name()
             .map_or(String::new(), |n| n.to_string_lossy().into_owned());
