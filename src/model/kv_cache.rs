@@ -11,11 +11,18 @@ use std::sync::Arc;
 
 use super::llama::Config;
 
-/// Keys and values of a token sequence, frozen and shared.
+/// Keys and values of a token sequence, frozen and shared. It may continue a parent (a
+/// task prompt shared by the branches continues its domain's prefix).
 #[derive(Debug)]
 pub struct Prefix {
+    /// Every token, the parent's first.
     tokens: Vec<u32>,
+    parent: Option<Arc<Prefix>>,
     kv_dim: usize,
+    /// Positions per layer in `k` and `v`: the length when copied ([`KvCache::freeze`]),
+    /// the capacity of the cache whose buffers it took ([`KvCache::share`]).
+    stride: usize,
+    /// The positions after the parent's.
     k: Vec<f32>,
     v: Vec<f32>,
 }
@@ -33,12 +40,20 @@ impl Prefix {
         self.tokens.is_empty()
     }
 
-    fn layer(&self, layer: usize) -> (&[f32], &[f32]) {
-        let n = self.tokens.len() * self.kv_dim;
-        (
-            &self.k[layer * n..(layer + 1) * n],
-            &self.v[layer * n..(layer + 1) * n],
-        )
+    fn parent_len(&self) -> usize {
+        self.parent.as_ref().map_or(0, |p| p.len())
+    }
+
+    /// The keys and values at `layer` of the parent's positions (none without a parent;
+    /// a parent has none of its own) and of this prefix's.
+    fn layer(&self, layer: usize) -> [(&[f32], &[f32]); 2] {
+        let at = layer * self.stride * self.kv_dim;
+        let n = (self.len() - self.parent_len()) * self.kv_dim;
+        let parent = self
+            .parent
+            .as_ref()
+            .map_or((&[][..], &[][..]), |p| p.layer(layer)[1]);
+        [parent, (&self.k[at..at + n], &self.v[at..at + n])]
     }
 }
 
@@ -122,30 +137,65 @@ impl KvCache {
         self.prefix = prefix;
     }
 
-    /// The keys and values computed so far, frozen into a prefix that other caches can
-    /// share. Copies them once.
+    /// The keys and values computed so far, frozen into a prefix (with no parent) that
+    /// other caches can share. Copies them once.
     pub fn freeze(&self) -> Arc<Prefix> {
         let tokens = self.tokens();
         let len = tokens.len();
-        let own = self.tokens.len();
         let mut k = Vec::with_capacity(self.layers * len * self.kv_dim);
         let mut v = Vec::with_capacity(self.layers * len * self.kv_dim);
         for layer in 0..self.layers {
-            if let Some(p) = &self.prefix {
-                let (pk, pv) = p.layer(layer);
-                k.extend_from_slice(pk);
-                v.extend_from_slice(pv);
+            for (ks, vs) in self.segments(layer, len) {
+                k.extend_from_slice(ks);
+                v.extend_from_slice(vs);
             }
-            let start = layer * self.capacity * self.kv_dim;
-            k.extend_from_slice(&self.k[start..start + own * self.kv_dim]);
-            v.extend_from_slice(&self.v[start..start + own * self.kv_dim]);
         }
         Arc::new(Prefix {
             tokens,
+            parent: None,
             kv_dim: self.kv_dim,
+            stride: len,
             k,
             v,
         })
+    }
+
+    /// The positions filled so far as a prefix for other caches, without copying keys and
+    /// values: the prefix takes this cache's buffers (and continues its prefix), and the
+    /// cache has no room until [`KvCache::reclaim`] gives them back. This is how the
+    /// branches of a plan continue one task prompt. A cache whose prefix has a parent
+    /// copies instead ([`KvCache::freeze`]): a prefix has at most one parent.
+    pub fn share(&mut self) -> Arc<Prefix> {
+        if self.prefix.as_ref().is_some_and(|p| p.parent.is_some()) {
+            return self.freeze();
+        }
+        let tokens = self.tokens();
+        let prefix = Prefix {
+            tokens,
+            parent: self.prefix.take(),
+            kv_dim: self.kv_dim,
+            stride: self.capacity,
+            k: std::mem::take(&mut self.k),
+            v: std::mem::take(&mut self.v),
+        };
+        self.tokens.clear();
+        self.capacity = 0;
+        Arc::new(prefix)
+    }
+
+    /// Takes back, empty, the buffers that [`KvCache::share`] gave to `prefix`, once nothing
+    /// else holds it; otherwise returns it.
+    pub fn reclaim(&mut self, prefix: Arc<Prefix>) -> Result<(), Arc<Prefix>> {
+        let fits =
+            |p: &Prefix| p.kv_dim == self.kv_dim && p.k.len() == self.layers * p.stride * p.kv_dim;
+        if self.capacity != 0 || !fits(&prefix) {
+            return Err(prefix);
+        }
+        let p = Arc::try_unwrap(prefix)?;
+        (self.k, self.v, self.capacity) = (p.k, p.v, p.stride);
+        self.tokens.clear();
+        self.prefix = None;
+        Ok(())
     }
 
     /// Appends `tokens` as positions whose keys and values the forward pass writes next;
@@ -170,20 +220,19 @@ impl KvCache {
         (k, v)
     }
 
-    /// The keys and values of positions `0..n` at `layer`, as the prefix part and the own
-    /// part (each `positions × kv_dim`).
-    pub(crate) fn segments(&self, layer: usize, n: usize) -> [(&[f32], &[f32]); 2] {
-        let (pk, pv) = self
-            .prefix
-            .as_ref()
-            .map_or((&[][..], &[][..]), |p| p.layer(layer));
-        let pn = (n.min(self.prefix_len())) * self.kv_dim;
-        let own = n.saturating_sub(self.prefix_len()) * self.kv_dim;
+    /// The keys and values of positions `0..n` at `layer`, in order: the prefix's parent's
+    /// part, the prefix's own and this cache's own (each `positions × kv_dim`).
+    pub(crate) fn segments(&self, layer: usize, n: usize) -> [(&[f32], &[f32]); 3] {
+        let empty: (&[f32], &[f32]) = (&[], &[]);
+        let [parent, prefix] = self.prefix.as_ref().map_or([empty; 2], |p| p.layer(layer));
         let start = layer * self.capacity * self.kv_dim;
-        [
-            (&pk[..pn], &pv[..pn]),
-            (&self.k[start..start + own], &self.v[start..start + own]),
-        ]
+        let own = (&self.k[start..], &self.v[start..]);
+        let mut left = n * self.kv_dim;
+        [parent, prefix, own].map(|(k, v)| {
+            let m = left.min(k.len());
+            left -= m;
+            (&k[..m], &v[..m])
+        })
     }
 
     pub(crate) fn kv_dim(&self) -> usize {
@@ -234,5 +283,91 @@ impl PrefixCache {
 
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::llama::RopeStyle;
+
+    fn cfg() -> Config {
+        Config {
+            arch: "llama".into(),
+            layers: 3,
+            hidden: 8,
+            ffn: 16,
+            heads: 2,
+            kv_heads: 1,
+            head_dim: 4,
+            vocab: 10,
+            rope_base: 10_000.0,
+            rope_style: RopeStyle::Interleaved,
+            rms_eps: 1e-5,
+            context_length: 64,
+        }
+    }
+
+    /// Appends `tokens` to `c`, each key and value telling layer, position and element apart.
+    fn fill(c: &mut KvCache, tokens: &[u32]) {
+        let first = c.append(tokens.iter().copied(), tokens.len()).unwrap();
+        for layer in 0..3 {
+            for pos in first..first + tokens.len() {
+                let (k, v) = c.slot_mut(layer, pos);
+                for (e, (k, v)) in k.iter_mut().zip(v).enumerate() {
+                    *k = (layer * 1000 + pos * 10 + e) as f32;
+                    *v = -*k;
+                }
+            }
+        }
+    }
+
+    /// Every key and value of `c`, layer by layer, whatever its segments.
+    fn rows(c: &KvCache) -> Vec<Vec<f32>> {
+        (0..3)
+            .map(|l| {
+                let s = c.segments(l, c.len());
+                let k: Vec<f32> = s.iter().flat_map(|x| x.0.iter().copied()).collect();
+                let v: Vec<f32> = s.iter().flat_map(|x| x.1.iter().copied()).collect();
+                [k, v].concat()
+            })
+            .collect()
+    }
+
+    /// A prompt shared without a copy (after a domain prefix) reads as the same prompt
+    /// copied into one prefix; its buffers come back once the branches let go of it.
+    #[test]
+    fn a_shared_prompt_equals_a_frozen_one_and_its_buffers_come_back() {
+        let mut d = KvCache::new(&cfg(), 5);
+        fill(&mut d, &[1, 2, 3]);
+        let domain = d.freeze();
+        let mut prompt = KvCache::with_prefix(&cfg(), domain.clone(), 6);
+        fill(&mut prompt, &[4, 5]);
+        let frozen = prompt.freeze();
+        let shared = prompt.share();
+        assert_eq!(prompt.remaining(), 0);
+        assert_eq!(shared.tokens(), &[1, 2, 3, 4, 5]);
+        assert_eq!(shared.tokens(), frozen.tokens());
+        let branch = |p: &Arc<Prefix>| {
+            let mut c = KvCache::with_prefix(&cfg(), p.clone(), 2);
+            fill(&mut c, &[6]);
+            c
+        };
+        let (a, b) = (branch(&shared), branch(&frozen));
+        assert_eq!(rows(&a), rows(&b));
+        assert_eq!(a.tokens(), vec![1, 2, 3, 4, 5, 6]);
+        // A cache over a chained prefix freezes into one plain prefix.
+        assert_eq!(rows(&KvCache::with_prefix(&cfg(), a.freeze(), 0)), rows(&b));
+
+        let shared = prompt.reclaim(shared).expect_err("a branch still holds it");
+        drop(a);
+        prompt.reclaim(shared).unwrap();
+        assert_eq!((prompt.len(), prompt.remaining()), (0, 6));
+        prompt.reset(Some(domain));
+        fill(&mut prompt, &[4, 5]);
+        assert_eq!(
+            rows(&prompt),
+            rows(&KvCache::with_prefix(&cfg(), frozen, 0))
+        );
     }
 }

@@ -665,9 +665,10 @@ const SCORE_CHUNK: usize = 32;
 /// Query heads one attention pass takes at once (several rows × the heads of a KV head).
 const MAX_QUERIES: usize = 16;
 
-/// One KV head of a cache: its keys and values (prefix and own segment).
+/// One KV head of a cache: its keys and values, in the cache's segments (a shared
+/// prefix's parent, the prefix, the cache's own positions).
 struct Kv<'a> {
-    seg: [(&'a [f32], &'a [f32]); 2],
+    seg: [(&'a [f32], &'a [f32]); 3],
     /// Offset of the KV head in a cache row.
     at: usize,
     kv_dim: usize,
@@ -675,31 +676,36 @@ struct Kv<'a> {
 }
 
 impl Kv<'_> {
-    /// Positions held (prefix and own segment).
+    /// Positions held (every segment).
     fn len(&self) -> usize {
-        (self.seg[0].0.len() + self.seg[1].0.len()) / self.kv_dim
+        self.seg.iter().map(|s| s.0.len()).sum::<usize>() / self.kv_dim
     }
 
     /// The keys of the segment holding position `p`, and the positions it spans.
     #[cfg(target_arch = "x86_64")]
     fn segment_of(&self, p: usize) -> (&[f32], usize, usize) {
-        let plen = self.seg[0].0.len() / self.kv_dim;
-        if p < plen {
-            (self.seg[0].0, 0, plen)
-        } else {
-            (self.seg[1].0, plen, self.len())
+        let mut start = 0;
+        for (k, _) in self.seg {
+            let end = start + k.len() / self.kv_dim;
+            if p < end {
+                return (k, start, end);
+            }
+            start = end;
         }
+        (self.seg[2].0, start, start)
     }
 
     /// The key and value of this KV head (`hd` wide) at position `p`.
     #[inline(always)]
     fn row(&self, p: usize, hd: usize) -> (&[f32], &[f32]) {
-        let [(pk, pv), (ok, ov)] = self.seg;
-        let plen = pk.len() / self.kv_dim;
-        let (k, v, o) = if p < plen {
-            (pk, pv, p * self.kv_dim)
+        let [(ak, av), (bk, bv), (ck, cv)] = self.seg;
+        let o = p * self.kv_dim;
+        let (k, v, o) = if o < ak.len() {
+            (ak, av, o)
+        } else if o - ak.len() < bk.len() {
+            (bk, bv, o - ak.len())
         } else {
-            (ok, ov, (p - plen) * self.kv_dim)
+            (ck, cv, o - ak.len() - bk.len())
         };
         let o = o + self.at;
         (&k[o..o + hd], &v[o..o + hd])
@@ -1149,8 +1155,8 @@ mod tests {
 
     /// Every attention build this CPU runs (AVX-512 with the transposed keys for a group of
     /// queries, AVX2, portable) gives the bits of the portable query-by-query pass: groups
-    /// of causal queries (each its own length, ragged chunk ends) over a prefix and an own
-    /// segment whose boundary falls inside a chunk, and single decode queries.
+    /// of causal queries (each its own length, ragged chunk ends) over three segments whose
+    /// boundaries fall inside chunks, and single decode queries.
     #[test]
     fn attention_builds_equal_the_portable_pass() {
         let mut rng = Lcg(11);
@@ -1160,10 +1166,16 @@ mod tests {
                 |n: usize| -> Vec<f32> { (0..n * kvd).map(|_| rng.f32() * 3.0).collect() };
             let (pk, pv, ok, ov) = (seg(plen), seg(plen), seg(own), seg(own));
             let total = plen + own;
+            // The prefix as a parent and a prefix continuing it (a shared task prompt).
+            let cut = plen / 3 * kvd;
             let qs: Vec<f32> = (0..MAX_QUERIES * hd).map(|_| rng.f32() * 3.0).collect();
             for at in [0, 64, 128] {
                 let kv = Kv {
-                    seg: [(&pk, &pv), (&ok, &ov)],
+                    seg: [
+                        (&pk[..cut], &pv[..cut]),
+                        (&pk[cut..], &pv[cut..]),
+                        (&ok, &ov),
+                    ],
                     at,
                     kv_dim: kvd,
                     scale: 0.125,

@@ -268,7 +268,13 @@ pub struct Runtime {
     pending: Pending,
     rec: Reconstruction,
     scratch: Scratch,
-    /// Branch caches; cache 0 also takes the task's prompt rows.
+    /// The task's rows after the domain's prefix; the branches continue it without a copy
+    /// ([`KvCache::share`]).
+    prompt: KvCache,
+    /// The prompt while the branches hold it; its buffers go back to `prompt` when the
+    /// next plan starts.
+    shared: Option<Arc<Prefix>>,
+    /// Branch caches: each holds its plan's rows after the shared prompt.
     caches: Vec<KvCache>,
     /// One-branch decoding, and two-branch decoding by the ablation's rule.
     greedy: Decoder,
@@ -439,20 +445,12 @@ impl Runtime {
             greedy.stop_after_actions(ends_line.clone(), n);
             contrastive.stop_after_actions(ends_line, n);
         }
-        // Cache 0 holds the task's rows and then its branch's plan; in two-branch modes the
-        // prompt is frozen into a shared prefix and each cache holds only its plan.
-        let own = opts.max_task_tokens + opts.max_plan_tokens + 1;
+        // The prompt cache holds the task's rows after the domain's prefix, which every
+        // branch then continues (one copy of the prompt however many branches); each branch
+        // cache holds the plan marker and its plan.
+        let prompt = KvCache::new(model.config(), opts.max_task_tokens);
         let caches = (0..branches)
-            .map(|b| {
-                KvCache::new(
-                    model.config(),
-                    if b == 0 {
-                        own
-                    } else {
-                        opts.max_plan_tokens + 1
-                    },
-                )
-            })
+            .map(|_| KvCache::new(model.config(), opts.max_plan_tokens + 1))
             .collect();
         let stop = Stop {
             max_tokens: opts.max_plan_tokens,
@@ -488,6 +486,8 @@ impl Runtime {
             adapter,
             domains,
             banks,
+            prompt,
+            shared: None,
             caches,
             greedy,
             contrastive,
@@ -566,10 +566,20 @@ impl Runtime {
             return self.plan_on_device(task_id, di, &task, &tokens, constraint.as_mut(), [t0, t1]);
         }
 
-        // The task's rows once, as sequence 0, after the domain's cached prefix; they write M.
+        // The task's rows once, after the domain's cached prefix; they write M. The last
+        // plan's branches let go of its prompt first, whose buffers come back.
         let (body, marker) = tokens.split_at(tokens.len() - 1);
         let w0 = known.prefix.len();
-        self.caches[0].reset(Some(known.prefix.clone()));
+        for c in &mut self.caches {
+            c.reset(None);
+        }
+        if let Some(p) = self.shared.take()
+            && self.prompt.reclaim(p).is_err()
+        {
+            // Unreachable (nothing else holds the prompt), but then new buffers will do.
+            self.prompt = KvCache::new(self.model.config(), self.opts.max_task_tokens);
+        }
+        self.prompt.reset(Some(known.prefix.clone()));
         let mut none = ();
         let hook: &mut dyn BlockHook = match (self.hook.as_mut(), self.adapter.as_mut()) {
             (Some(h), _) => {
@@ -582,13 +592,7 @@ impl Runtime {
             }
             (None, None) => &mut none,
         };
-        prefill(
-            &self.model,
-            &mut self.scratch,
-            &mut self.caches[0],
-            body,
-            hook,
-        )?;
+        prefill(&self.model, &mut self.scratch, &mut self.prompt, body, hook)?;
         let t_body = Instant::now();
         if let Some(h) = self.hook.as_mut() {
             h.write()?;
@@ -627,12 +631,11 @@ impl Runtime {
             _ => ((0, 0), 1),
         };
         let t3 = Instant::now();
-        if branches > 1 {
-            let shared = self.caches[0].freeze();
-            for c in &mut self.caches {
-                c.reset(Some(shared.clone()));
-            }
+        let shared = self.prompt.share();
+        for c in &mut self.caches[..branches] {
+            c.reset(Some(shared.clone()));
         }
+        self.shared = Some(shared);
 
         // The plan marker once per branch, one batch: the first plan logits of each.
         let rows: Vec<Row> = (0..branches)
