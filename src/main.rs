@@ -236,6 +236,10 @@ enum Command {
         without_book: bool,
         #[arg(long, default_value_t = 128)]
         max_tokens: usize,
+        /// Draft tokens checked per decoding pass (prompt lookup; the same plan in fewer
+        /// passes); 0 turns drafts off. Default: none on the CPU, 6 on a GPU.
+        #[arg(long)]
+        draft: Option<usize>,
         /// Closed loop: stop after this many actions.
         #[arg(long)]
         max_actions: Option<usize>,
@@ -485,6 +489,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             ablation,
             without_book,
             max_tokens,
+            draft,
             max_actions,
             feedback,
             threads,
@@ -499,6 +504,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 without_book,
                 threads,
                 max_plan_tokens: max_tokens,
+                max_draft: draft,
                 max_actions,
                 device: device.parse()?,
                 ..runtime::RuntimeOptions::default()

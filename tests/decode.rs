@@ -228,15 +228,31 @@ fn run(
     c: Option<&mut Constraint>,
     hook: &mut dyn BlockHook,
 ) -> Decoded {
+    run_drafted(m, tok, prompt, rule, c, hook, 0)
+}
+
+/// [`run`] with drafts of up to `draft` tokens.
+fn run_drafted(
+    m: &Model,
+    tok: &Tokenizer,
+    prompt: &[u32],
+    rule: Rule,
+    c: Option<&mut Constraint>,
+    hook: &mut dyn BlockHook,
+    draft: usize,
+) -> Decoded {
     let stop = Stop {
         max_tokens: 40,
         tokens: tok.control_tokens().to_vec(),
     };
-    let mut scratch = m.scratch(64, 2);
+    let mut scratch = m.scratch_tail(64, 2, draft + 1);
     let mut dec = Decoder::new(rule, tok.vocab_size(), stop.max_tokens);
+    dec.drafting(draft, prompt.len());
     let mut caches = share_prompt(m, &mut scratch, prompt, rule.branches(), 64, hook).unwrap();
     let mut refs: Vec<_> = caches.iter_mut().collect();
-    let d = dec.run(m, &mut scratch, &mut refs, hook, c, &stop).unwrap();
+    let d = dec
+        .run(m, &mut scratch, &mut refs, hook, c, &stop, &[prompt])
+        .unwrap();
     // The end token, chosen or forced, is not among the tokens.
     let ended = usize::from(matches!(d.stop, End::Token(_)));
     assert!(d.tokens.len() + ended >= d.chosen + d.forced, "{d:?}");
@@ -330,7 +346,15 @@ fn the_decoding_loop_on_the_model() {
     let mut refs: Vec<_> = caches.iter_mut().collect();
     let mut c = Constraint::new(&a, &t, Mode::Grammar);
     let d = dec
-        .run(&m, &mut scratch, &mut refs, &mut (), Some(&mut c), &stop)
+        .run(
+            &m,
+            &mut scratch,
+            &mut refs,
+            &mut (),
+            Some(&mut c),
+            &stop,
+            &[],
+        )
         .unwrap();
     let text = tok.decode(&d.tokens).unwrap();
     assert_eq!(d.stop, End::Actions, "{text:?}");
@@ -351,4 +375,43 @@ fn the_decoding_loop_on_the_model() {
     );
     let (text, v) = check(&t, &tok, &d);
     assert!(v.failure.is_none(), "{text}");
+}
+
+/// Drafts change no plan, only the passes it takes: every rule and constraint decodes the
+/// same tokens with and without them (the CPU kernels give a row's logits to the bit
+/// whatever the batch, tests/model.rs), and a prompt that holds the text the model copies
+/// lets drafts through.
+#[test]
+fn drafts_change_no_plan_only_the_passes() {
+    let (g, tok) = tokenizer();
+    let m = Model::load(&g, 2).unwrap();
+    let end = tok.token_id(END).unwrap();
+    let (_d, _p, t) = task(
+        "pddlgym/minecraft.pddl",
+        "pddlgym/minecraft_test/test_problem0.pddl",
+    );
+    let a = Automaton::new(&t, &tok, end).unwrap();
+    let lines: String = (0..4).map(|op| line(&t, op)).collect();
+    let prompt = tok
+        .encode(&format!(
+            "<|im_start|>user\nRepeat these lines.\n{lines}<|im_end|>\n<|im_start|>assistant\n"
+        ))
+        .unwrap();
+    let mut drafted = 0;
+    for rule in [Rule::Greedy, Rule::Contrastive { theta: THETA }] {
+        for mode in [None, Some(Mode::Grammar), Some(Mode::Applicable)] {
+            let decode = |draft: usize| {
+                let mut c = mode.map(|mode| Constraint::new(&a, &t, mode));
+                run_drafted(&m, &tok, &prompt, rule, c.as_mut(), &mut Weaken, draft)
+            };
+            let (plain, fast) = (decode(0), decode(6));
+            let why = format!("{rule:?} {mode:?}: {:?}", tok.decode(&plain.tokens));
+            assert_eq!(plain.tokens, fast.tokens, "{why}");
+            assert_eq!(plain.stop, fast.stop, "{why}");
+            assert_eq!(plain.drafted, 0, "{why}");
+            assert!(fast.forwards <= plain.forwards, "{why}: {fast:?}");
+            drafted += fast.drafted;
+        }
+    }
+    assert!(drafted > 0, "no draft was ever taken");
 }

@@ -80,7 +80,47 @@ fn device_forward_agrees_with_the_cpu_backbone_on_smollm2() {
             },
             None,
             &stop,
+            &[],
         )
         .unwrap();
     assert_eq!(d.tokens, cpu.tokens, "{:?}", tok.decode(&d.tokens));
+}
+
+/// Drafts on the device path: the multi-row pass that checks them gives the plan that
+/// one row per pass gives, in fewer passes.
+#[test]
+fn device_drafts_change_the_passes_not_the_tokens() {
+    let g =
+        GgufFile::open(&nesypr::assets::default_gguf()).expect("default GGUF (run tools/setup)");
+    let tok = Tokenizer::from_gguf(&g).unwrap();
+    let dev = DeviceModel::load(&g, None, &Device::Cpu, DType::F32, 256).unwrap();
+    let prompt = tok
+        .encode(
+            "<|im_start|>user\nRepeat these lines.\n(pick-up a)\n(stack a b)\n(pick-up c)\n\
+             (stack c a)\n<|im_end|>\n<|im_start|>assistant\n",
+        )
+        .unwrap();
+    let stop = Stop {
+        max_tokens: 24,
+        tokens: tok.control_tokens().to_vec(),
+    };
+    let decode = |draft: usize| {
+        let mut st = dev.state(1, 256, 1).unwrap();
+        st.reset(None).unwrap();
+        st.prompt(&dev, &prompt).unwrap();
+        st.start(&dev, prompt[prompt.len() - 1]).unwrap();
+        let mut dec = Decoder::new(Rule::Greedy, dev.config().vocab, stop.max_tokens);
+        dec.drafting(draft, prompt.len());
+        let mut b = DeviceBranches {
+            model: &dev,
+            state: &mut st,
+        };
+        dec.run_on(&mut b, None, &stop, &[&prompt]).unwrap()
+    };
+    let (plain, fast) = (decode(0), decode(6));
+    assert_eq!(plain.tokens, fast.tokens, "{:?}", tok.decode(&plain.tokens));
+    assert!(
+        fast.drafted > 0 && fast.forwards < plain.forwards,
+        "{fast:?}"
+    );
 }

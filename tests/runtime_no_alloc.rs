@@ -1,7 +1,8 @@
 //! No heap allocation per generated token, checked with a counting allocator (every thread,
 //! the model's thread pool included) on the real bundle: the planning path's decoding loop
 //! — the backbone's forward pass of both branches, the memory module's read of R+ and R-,
-//! contrastive choice, constraint masking — allocates the same for 4 plan tokens as for 24.
+//! contrastive choice, constraint masking, drafts and their check — allocates the same for
+//! 4 plan tokens as for 24.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
@@ -68,7 +69,8 @@ fn the_contrastive_decoding_loop_allocates_nothing_per_token() {
     // The prompt once, memory written from it; the second branch reads another R.
     let mut hook = MemoryHook::new(&b.weights, 2, 1024);
     hook.begin(w0, body.len()).unwrap();
-    let mut scratch = model.scratch(64, 2);
+    let draft = nesypr::runtime::GPU_MAX_DRAFT;
+    let mut scratch = model.scratch_tail(64, 2, draft + 1);
     let mut cache = KvCache::new(model.config(), body.len());
     prefill(&model, &mut scratch, &mut cache, body, &mut hook).unwrap();
     hook.write().unwrap();
@@ -84,7 +86,10 @@ fn the_contrastive_decoding_loop_allocates_nothing_per_token() {
     let automaton = Automaton::new(&task, &tok, end).unwrap();
 
     let mut allocations = vec![];
+    // The first plan warms up: the tile kernels' per-thread buffers are made the first
+    // time a thread of the pool runs a batch of a draft's size.
     for (mode, max_tokens) in [
+        (Mode::None, 4),
         (Mode::None, 4),
         (Mode::None, 24),
         (Mode::Grammar, 4),
@@ -106,6 +111,7 @@ fn the_contrastive_decoding_loop_allocates_nothing_per_token() {
             tok.vocab_size(),
             max_tokens,
         );
+        dec.drafting(draft, tokens.len());
         // No stop token: mode none runs to the budget.
         let stop = Stop {
             max_tokens,
@@ -121,6 +127,7 @@ fn the_contrastive_decoding_loop_allocates_nothing_per_token() {
                 &mut hook,
                 c.as_mut(),
                 &stop,
+                &[&tokens],
             )
             .unwrap();
         let n = ALLOCATIONS.load(Ordering::SeqCst) - before;
@@ -133,7 +140,7 @@ fn the_contrastive_decoding_loop_allocates_nothing_per_token() {
     // The plan's token vector, allocated once with its capacity (which also shows that
     // the counter counts), and nothing per token.
     assert!(
-        allocations.iter().all(|&(_, _, n)| n == 1),
+        allocations.iter().skip(1).all(|&(_, _, n)| n == 1),
         "{allocations:?}"
     );
 }

@@ -160,7 +160,15 @@ fn main() -> Result<()> {
             let mut c = (mode != Mode::None).then(|| Constraint::new(&a, &task, mode));
             let mut dec = Decoder::new(rule, vocab, tokens);
             let t = Instant::now();
-            let r = dec.run(&model, &mut scratch, &mut refs, &mut (), c.as_mut(), &stop)?;
+            let r = dec.run(
+                &model,
+                &mut scratch,
+                &mut refs,
+                &mut (),
+                c.as_mut(),
+                &stop,
+                &[],
+            )?;
             times.push(t.elapsed());
             last = Some(r);
         }

@@ -14,7 +14,7 @@
 //!
 //! Usage: cargo bench --bench device -- [--device cpu|cuda] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
-//!   [--check] [--bundle DIR] [--max-task-tokens N] [--out FILE]
+//!   [--check] [--bundle DIR] [--max-task-tokens N] [--draft N] [--out FILE]
 
 mod render;
 
@@ -77,6 +77,11 @@ pub struct PlanRow {
     pub total_s: f64,
     pub in_tokens: usize,
     pub out_tokens: usize,
+    /// Decoding passes, and plan tokens a draft had guessed (runs before drafts lack them).
+    #[serde(default)]
+    pub passes: usize,
+    #[serde(default)]
+    pub drafted: usize,
     /// Branches decoded (the CPU runtime runs one while R+ = R-).
     pub branches: usize,
     pub success: bool,
@@ -121,6 +126,8 @@ struct Args {
     bundle: PathBuf,
     /// The runtime's task-prompt budget (VirtualHome's prompts need up to ~3000 tokens).
     max_task_tokens: usize,
+    /// Draft tokens per decoding pass (0: none; default: the backend's).
+    draft: Option<usize>,
 }
 
 fn parse() -> Result<Option<Args>> {
@@ -136,6 +143,7 @@ fn parse() -> Result<Option<Args>> {
         out: None,
         bundle: Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minecraft"),
         max_task_tokens: RuntimeOptions::default().max_task_tokens,
+        draft: None,
     };
     let mut it = std::env::args().skip(1);
     let mut render: Vec<PathBuf> = Vec::new();
@@ -167,6 +175,7 @@ fn parse() -> Result<Option<Args>> {
             "--out" => a.out = Some(value()?.into()),
             "--bundle" => a.bundle = value()?.into(),
             "--max-task-tokens" => a.max_task_tokens = value()?.parse()?,
+            "--draft" => a.draft = Some(value()?.parse()?),
             "--render" => render.extend(it.by_ref().filter(|f| f != "--bench").map(PathBuf::from)),
             "--bench" => {}
             _ => bail!("unknown flag {flag} (see the doc comment of bench/device/main.rs)"),
@@ -271,6 +280,7 @@ fn runtime(a: &Args, device: Backend, ablation: Ablation) -> Result<Runtime> {
         threads: a.threads,
         max_plan_tokens: MAX_TOKENS,
         max_task_tokens: a.max_task_tokens,
+        max_draft: a.draft,
         device,
         device_dtype: a.dtype,
         ..RuntimeOptions::default()
@@ -381,6 +391,8 @@ fn main() -> Result<()> {
                     total_s: l.total().as_secs_f64(),
                     in_tokens: out.tokens_in,
                     out_tokens: out.tokens_out,
+                    passes: out.passes,
+                    drafted: out.drafted,
                     branches: out.branches,
                     success: out.success(),
                     same_plan_as_cpu: cpu_out.as_ref().map(|c| c.text == out.text),
@@ -390,7 +402,7 @@ fn main() -> Result<()> {
                     same_first_token: cmp.map(|c| c.3),
                 };
                 eprintln!(
-                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1} of which memory {:.1}, banks {:.2}, decode {:.1}) {} in / {} out, {} branch(es){}{}",
+                    "{:<46} {:<11} {:>7.1} ms (prefill {:.1} of which memory {:.1}, banks {:.2}, decode {:.1}) {} in / {} out ({} drafted, {} passes), {} branch(es){}{}",
                     row.problem,
                     row.rule,
                     row.total_s * 1e3,
@@ -400,6 +412,8 @@ fn main() -> Result<()> {
                     row.decode_s * 1e3,
                     row.in_tokens,
                     row.out_tokens,
+                    row.drafted,
+                    row.passes,
                     row.branches,
                     if row.success { " solved" } else { "" },
                     row.same_plan_as_cpu.map_or(String::new(), |s| format!(
@@ -422,10 +436,16 @@ fn main() -> Result<()> {
         date: render::now_utc(),
         load_average_at_start: load_avg.trim().to_string(),
         settings: format!(
-            "every {}th test problem (sorted by path){}, one runtime per rule with feedback from the validator after each plan (banks in memory, start empty), mode none, max {MAX_TOKENS} tokens, rules {:?}",
+            "every {}th test problem (sorted by path){}, one runtime per rule with feedback from the validator after each plan (banks in memory, start empty), mode none, max {MAX_TOKENS} tokens, drafts of up to {} tokens, rules {:?}",
             a.every,
             a.limit
                 .map_or(String::new(), |l| format!(", at most {l} per suite")),
+            RuntimeOptions {
+                device: a.backend,
+                max_draft: a.draft,
+                ..RuntimeOptions::default()
+            }
+            .draft(),
             a.rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>(),
         ),
         bundle: format!("{} ({})", a.bundle.display(), bundle.manifest.fingerprint),

@@ -12,10 +12,12 @@
 
 pub mod constraint;
 pub mod contrastive;
+pub mod draft;
 pub mod run;
 
 pub use constraint::{Advance, Automaton, Constraint, ConstraintError, Mode};
 pub use contrastive::{ContrastiveError, THETA, choose, p_cp};
+pub use draft::Drafter;
 pub use run::{Branches, Decoded, Decoder, DeviceBranches, End, Rule};
 
 use std::str::FromStr;

@@ -6,6 +6,9 @@
 //! model's [`BlockHook`]: the memory module reads R+ in sequence 0 and R- in sequence 1.
 //! In closed loop, where only the first actions of a plan are executed before the next
 //! observation, the loop can stop after a number of complete action lines.
+//! With drafts on ([`Decoder::drafting`]), each pass also feeds a guess of the next tokens
+//! (`draft`) and keeps the ones the rule would have chosen; the rejected ones' positions
+//! are forgotten, so the plan is the same as without drafts.
 //! The loop runs on anything that implements [`Branches`]: the CPU backbone (`run`) or
 //! the device path (`model::device::DeviceState`).
 
@@ -14,6 +17,7 @@ use std::sync::Arc;
 use super::DecodeError;
 use super::constraint::{Advance, Constraint};
 use super::contrastive::choose;
+use super::draft::Drafter;
 use crate::model::device::{DeviceModel, DeviceState};
 use crate::model::generate::{Stop, argmax, prefill};
 use crate::model::kv_cache::KvCache;
@@ -23,12 +27,16 @@ use crate::model::llama::{BlockHook, Model, Row, Scratch};
 pub trait Branches {
     /// How many branches (1 or 2).
     fn count(&self) -> usize;
-    /// The branches' next-token logits, branch-major (`vocab` each).
+    /// The branches' next-token logits after each of the last `tail` tokens fed (one
+    /// after the prompt), branch-major: `tail × vocab` each.
     fn logits(&self) -> &[f32];
     /// Positions left in the fullest branch.
     fn remaining(&self) -> usize;
-    /// Runs `tokens` through every branch; their logits afterwards.
-    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError>;
+    /// Runs `tokens` through every branch, with the logits after each of the last `tail`
+    /// of them (at least one).
+    fn feed(&mut self, tokens: &[u32], tail: usize) -> Result<(), DecodeError>;
+    /// Forgets the last `n` tokens fed to every branch (draft tokens the rule rejected).
+    fn rewind(&mut self, n: usize);
 }
 
 /// The CPU backbone's branches: one cache each, a batch of rows per feed.
@@ -53,26 +61,29 @@ impl Branches for CpuBranches<'_, '_> {
         self.caches.iter().map(|c| c.remaining()).min().unwrap_or(0)
     }
 
-    /// Rows of every branch, in chunks of the scratch's rows, logits after the last chunk.
-    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError> {
+    /// Rows of every branch, in chunks of the scratch's rows (the last one full, so that
+    /// it holds the `tail`), logits after the last chunk.
+    fn feed(&mut self, tokens: &[u32], tail: usize) -> Result<(), DecodeError> {
         let n = self.caches.len();
         let per = (self.scratch.max_rows() / n).max(1);
-        let chunks = tokens.len().div_ceil(per);
-        for (i, part) in tokens.chunks(per).enumerate() {
+        let (before, last) = tokens.split_at(tokens.len().saturating_sub(per));
+        let parts = before.chunks(per).map(|p| (p, 0));
+        for (part, tail) in parts.chain([(last, tail)]) {
             self.rows.clear();
             for seq in 0..n {
                 self.rows
                     .extend(part.iter().map(|&token| Row { seq, token }));
             }
-            self.model.forward(
-                self.scratch,
-                self.rows,
-                self.caches,
-                self.hook,
-                i + 1 == chunks,
-            )?;
+            self.model
+                .forward_tail(self.scratch, self.rows, self.caches, self.hook, tail)?;
         }
         Ok(())
+    }
+
+    fn rewind(&mut self, n: usize) {
+        for c in self.caches.iter_mut() {
+            c.truncate(c.len().saturating_sub(n));
+        }
     }
 }
 
@@ -95,8 +106,13 @@ impl Branches for DeviceBranches<'_> {
         self.state.remaining()
     }
 
-    fn feed(&mut self, tokens: &[u32]) -> Result<(), DecodeError> {
-        Ok(self.state.forward(self.model, tokens, true)?)
+    fn feed(&mut self, tokens: &[u32], tail: usize) -> Result<(), DecodeError> {
+        Ok(self.state.forward_tail(self.model, tokens, tail)?)
+    }
+
+    fn rewind(&mut self, n: usize) {
+        let len = self.state.len();
+        self.state.truncate(len.saturating_sub(n));
     }
 }
 
@@ -141,8 +157,21 @@ pub struct Decoded {
     pub chosen: usize,
     /// Tokens the constraint forced (appended without a choice).
     pub forced: usize,
+    /// Chosen tokens that a draft had guessed (checked in the pass that fed the token
+    /// before them).
+    pub drafted: usize,
     /// Forward passes of the batch.
     pub forwards: usize,
+}
+
+/// What taking a token does to the plan.
+enum Take {
+    /// The plan goes on with the token.
+    Push,
+    /// The plan ends with the token (the action budget).
+    PushAndEnd(End),
+    /// The plan ends before the token (an end token).
+    End(End),
 }
 
 /// The loop's rule and buffers, sized once for a vocabulary and a plan length.
@@ -155,6 +184,10 @@ pub struct Decoder {
     rows: Vec<Row>,
     /// Per token id: whether it ends an action line; and how many lines end the plan.
     actions: Option<(Box<[bool]>, usize)>,
+    drafter: Option<Drafter>,
+    /// The draft of a step, and the tokens fed (chosen, forced, draft).
+    draft: Vec<u32>,
+    feed: Vec<u32>,
 }
 
 impl Decoder {
@@ -169,7 +202,20 @@ impl Decoder {
             pending: Vec::with_capacity(max_tokens + 1),
             rows: Vec::with_capacity(2 * (max_tokens + 1)),
             actions: None,
+            drafter: None,
+            draft: Vec::new(),
+            feed: Vec::with_capacity(max_tokens + 1),
         }
+    }
+
+    /// Feeds each step a draft of up to `max_draft` tokens (0: none) looked up in the plan
+    /// and the newest `max_prompt` tokens of its prompt (`decode::draft`); plans stay the
+    /// same, passes get fewer.
+    pub fn drafting(&mut self, max_draft: usize, max_prompt: usize) {
+        let max_plan = self.pending.capacity();
+        self.drafter = (max_draft > 0).then(|| Drafter::new(max_draft, max_prompt, max_plan));
+        self.draft = Vec::with_capacity(max_draft);
+        self.feed = Vec::with_capacity(max_plan + max_draft);
     }
 
     /// Ends every plan after `max` complete action lines (closed loop). `ends_line[t]`
@@ -189,18 +235,30 @@ impl Decoder {
         logits: &[f32],
         constraint: Option<&mut Constraint>,
     ) -> Result<u32, DecodeError> {
-        let rule = self.rule;
+        self.choose_at(logits, 1, 0, constraint)
+    }
+
+    /// [`Decoder::choose`] from row `at` of each branch's `tail` rows.
+    fn choose_at(
+        &mut self,
+        logits: &[f32],
+        tail: usize,
+        at: usize,
+        constraint: Option<&mut Constraint>,
+    ) -> Result<u32, DecodeError> {
+        let (rule, v) = (self.rule, self.vocab);
         let n = rule.branches();
-        if logits.len() != n * self.vocab {
+        if logits.len() != n * tail * v || at >= tail {
             return Err(DecodeError::Branches {
                 rule,
                 need: n,
-                got: logits.len() / self.vocab.max(1),
+                got: logits.len() / (tail * v).max(1),
             });
         }
-        self.plus.copy_from_slice(&logits[..self.vocab]);
+        let row = |seq: usize| &logits[(seq * tail + at) * v..(seq * tail + at + 1) * v];
+        self.plus.copy_from_slice(row(0));
         if n == 2 {
-            self.minus.copy_from_slice(&logits[self.vocab..]);
+            self.minus.copy_from_slice(row(1));
         }
         if let Some(c) = constraint {
             c.mask(&mut self.plus);
@@ -217,6 +275,7 @@ impl Decoder {
     /// Decodes a plan on the CPU backbone. `caches` are the branches (one per
     /// `Rule::branches`), each already holding the prompt, and `scratch.logits()` holds
     /// their next-token logits (see [`share_prompt`]). As [`Decoder::run_on`].
+    #[allow(clippy::too_many_arguments)] // the CPU backbone's parts, borrowed apart
     pub fn run(
         &mut self,
         model: &Model,
@@ -225,6 +284,7 @@ impl Decoder {
         hook: &mut dyn BlockHook,
         constraint: Option<&mut Constraint>,
         stop: &Stop,
+        prompt: &[&[u32]],
     ) -> Result<Decoded, DecodeError> {
         let mut rows = std::mem::take(&mut self.rows);
         let mut b = CpuBranches {
@@ -234,19 +294,21 @@ impl Decoder {
             hook,
             rows: &mut rows,
         };
-        let out = self.run_on(&mut b, constraint, stop);
+        let out = self.run_on(&mut b, constraint, stop, prompt);
         self.rows = rows;
         out
     }
 
     /// Decodes a plan on `branches` (one per `Rule::branches`), whose logits are those
-    /// after the prompt. Stops at a token of `stop.tokens`, at the constraint's end token,
-    /// after `stop.max_tokens` tokens, when a branch is full, or at the action budget.
+    /// after the prompt (`prompt`, in parts: where drafts are looked up). Stops at a token
+    /// of `stop.tokens`, at the constraint's end token, after `stop.max_tokens` tokens,
+    /// when a branch is full, or at the action budget.
     pub fn run_on(
         &mut self,
         branches: &mut dyn Branches,
         mut constraint: Option<&mut Constraint>,
         stop: &Stop,
+        prompt: &[&[u32]],
     ) -> Result<Decoded, DecodeError> {
         let rule = self.rule;
         let n = rule.branches();
@@ -262,38 +324,36 @@ impl Decoder {
             stop: End::MaxTokens,
             chosen: 0,
             forced: 0,
+            drafted: 0,
             forwards: 0,
         };
+        if let Some(dr) = self.drafter.as_mut() {
+            dr.begin(prompt);
+        }
         let mut lines = 0;
+        // The logits rows per branch of the last pass, the row the next choice reads, and
+        // that choice when the check of a draft already made it.
+        let (mut tail, mut at, mut ahead) = (1, 0, None);
         while d.tokens.len() < stop.max_tokens {
-            let logits = branches.logits().get(..n * self.vocab).unwrap_or(&[]);
-            let t = self.choose(logits, constraint.as_deref_mut())?;
+            let t = match ahead.take() {
+                Some(t) => t,
+                None => self.choose_at(branches.logits(), tail, at, constraint.as_deref_mut())?,
+            };
             d.chosen += 1;
             self.pending.clear();
             let (mut t, mut forced, mut ended) = (t, false, None);
             loop {
-                if stop.tokens.contains(&t) {
-                    ended = Some(End::Token(t));
-                    break;
-                }
-                if let Some(c) = constraint.as_deref_mut()
-                    && c.advance(t)? == Advance::End
-                {
-                    ended = Some(End::Token(t));
-                    break;
+                match self.take(t, constraint.as_deref_mut(), stop, &mut lines)? {
+                    Take::End(end) => {
+                        ended = Some(end);
+                        break;
+                    }
+                    Take::PushAndEnd(end) => ended = Some(end),
+                    Take::Push => {}
                 }
                 self.pending.push(t);
                 d.forced += usize::from(forced);
-                if let Some((ends_line, max)) = &self.actions
-                    && ends_line.get(t as usize) == Some(&true)
-                {
-                    lines += 1;
-                    if lines >= *max {
-                        ended = Some(End::Actions);
-                        break;
-                    }
-                }
-                if d.tokens.len() + self.pending.len() == stop.max_tokens {
+                if ended.is_some() || d.tokens.len() + self.pending.len() == stop.max_tokens {
                     break;
                 }
                 match constraint.as_deref().and_then(Constraint::forced) {
@@ -313,10 +373,86 @@ impl Decoder {
                 d.stop = End::CacheFull;
                 return Ok(d);
             }
-            branches.feed(&self.pending)?;
+            self.draft.clear();
+            if let Some(dr) = self.drafter.as_mut() {
+                dr.push(&self.pending);
+                let room = (stop.max_tokens - d.tokens.len())
+                    .min(branches.remaining() - self.pending.len());
+                dr.draft(room, &mut self.draft);
+            }
+            self.feed.clear();
+            self.feed.extend_from_slice(&self.pending);
+            self.feed.extend_from_slice(&self.draft);
+            tail = self.draft.len() + 1;
+            branches.feed(&self.feed, tail)?;
             d.forwards += 1;
+            // The draft's tokens as long as the rule agrees: the logits after the token
+            // before each say what it would have chosen.
+            at = 0;
+            let mut ended = None;
+            while ended.is_none() && at < self.draft.len() {
+                let guess = self.draft[at];
+                let t = self.choose_at(branches.logits(), tail, at, constraint.as_deref_mut())?;
+                if t != guess {
+                    ahead = Some(t);
+                    break;
+                }
+                d.chosen += 1;
+                d.drafted += 1;
+                at += 1;
+                ended = match self.take(t, constraint.as_deref_mut(), stop, &mut lines)? {
+                    Take::End(end) => Some(end),
+                    Take::PushAndEnd(end) => {
+                        d.tokens.push(t);
+                        Some(end)
+                    }
+                    Take::Push => {
+                        d.tokens.push(t);
+                        None
+                    }
+                };
+            }
+            // The caches keep the accepted tokens only (an end token is not kept).
+            let kept = at - usize::from(matches!(ended, Some(End::Token(_))));
+            branches.rewind(self.draft.len() - kept);
+            if let Some(end) = ended {
+                d.stop = end;
+                return Ok(d);
+            }
+            if let Some(dr) = self.drafter.as_mut() {
+                dr.push(&self.draft[..at]);
+            }
         }
         Ok(d)
+    }
+
+    /// What token `t` does to the plan: an end token or the constraint's end ends it
+    /// before `t`; the last line of the action budget ends it with `t`. Advances the
+    /// constraint and counts `lines`.
+    fn take(
+        &self,
+        t: u32,
+        constraint: Option<&mut Constraint>,
+        stop: &Stop,
+        lines: &mut usize,
+    ) -> Result<Take, DecodeError> {
+        if stop.tokens.contains(&t) {
+            return Ok(Take::End(End::Token(t)));
+        }
+        if let Some(c) = constraint
+            && c.advance(t)? == Advance::End
+        {
+            return Ok(Take::End(End::Token(t)));
+        }
+        if let Some((ends_line, max)) = &self.actions
+            && ends_line.get(t as usize) == Some(&true)
+        {
+            *lines += 1;
+            if *lines >= *max {
+                return Ok(Take::PushAndEnd(End::Actions));
+            }
+        }
+        Ok(Take::Push)
     }
 }
 

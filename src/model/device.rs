@@ -447,9 +447,13 @@ impl DeviceModel {
     }
 
     /// The next-token logits (B × vocab, f32) of the last row of each sequence.
-    fn head(&self, x: &Tensor, b: usize, t: usize) -> Result<Tensor, DeviceError> {
+    /// The logits after each of the last `tail` rows of every sequence: (b·tail) × vocab.
+    fn head(&self, x: &Tensor, b: usize, t: usize, tail: usize) -> Result<Tensor, DeviceError> {
         let d = self.cfg.hidden;
-        let last = x.reshape((b, t, d))?.narrow(1, t - 1, 1)?.reshape((b, d))?;
+        let last = x
+            .reshape((b, t, d))?
+            .narrow(1, t - tail, tail)?
+            .reshape((b * tail, d))?;
         let h = rms_norm(&last, &self.out_norm, self.cfg.rms_eps)?;
         let w = self.output.as_ref().unwrap_or(&self.embed);
         Ok(h.matmul(&w.t()?)?.to_dtype(DType::F32)?)
@@ -535,6 +539,12 @@ impl DeviceState {
     /// The logits of the last forward pass: `vocab` per sequence, sequence-major.
     pub fn logits(&self) -> &[f32] {
         &self.logits
+    }
+
+    /// Forgets the positions from `len` on (draft tokens that decoding rejected); the next
+    /// forward pass writes their slots again.
+    pub fn truncate(&mut self, len: usize) {
+        self.len = self.len.min(len);
     }
 
     /// Starts over from `prefix` (or from nothing). A prefix already in place (the same
@@ -699,10 +709,23 @@ impl DeviceState {
         tokens: &[u32],
         logits: bool,
     ) -> Result<(), DeviceError> {
+        self.forward_tail(model, tokens, usize::from(logits))
+    }
+
+    /// [`DeviceState::forward`] with the logits after each of the last `tail` tokens:
+    /// `tail` rows of `vocab` per sequence, sequence-major (checking draft tokens).
+    pub fn forward_tail(
+        &mut self,
+        model: &DeviceModel,
+        tokens: &[u32],
+        tail: usize,
+    ) -> Result<(), DeviceError> {
         let c = &model.cfg;
         let (b, t, pos) = (self.batch, tokens.len(), self.len);
-        if t == 0 {
-            return Err(DeviceError::Use("no tokens".into()));
+        if t == 0 || tail > t {
+            return Err(DeviceError::Use(format!(
+                "{t} tokens with the logits of the last {tail}"
+            )));
         }
         if t > self.remaining() {
             return Err(DeviceError::CacheFull {
@@ -829,8 +852,11 @@ impl DeviceState {
         }
         self.len += t;
         self.logits.clear();
-        if logits {
-            let l = model.head(&x, b, t)?.flatten_all()?.to_vec1::<f32>()?;
+        if tail > 0 {
+            let l = model
+                .head(&x, b, t, tail)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
             self.logits.extend_from_slice(&l);
         }
         Ok(())

@@ -131,6 +131,13 @@ impl KvCache {
         self.tokens.clear();
     }
 
+    /// Forgets the positions from `len` on (never the prefix's): the draft tokens that
+    /// decoding rejected. Their slots are written again by the next forward pass.
+    pub fn truncate(&mut self, len: usize) {
+        let own = len.saturating_sub(self.prefix_len());
+        self.tokens.truncate(own);
+    }
+
     /// Drops everything and continues `prefix` (or nothing) from now on.
     pub fn reset(&mut self, prefix: Option<Arc<Prefix>>) {
         self.tokens.clear();
@@ -369,5 +376,23 @@ mod tests {
             rows(&prompt),
             rows(&KvCache::with_prefix(&cfg(), frozen, 0))
         );
+    }
+
+    /// Truncating forgets own positions only, and what is written after them reads as if
+    /// they had never been there.
+    #[test]
+    fn truncating_forgets_the_rejected_positions_but_never_the_prefix() {
+        let mut d = KvCache::new(&cfg(), 3);
+        fill(&mut d, &[1, 2]);
+        let mut c = KvCache::with_prefix(&cfg(), d.freeze(), 4);
+        fill(&mut c, &[3, 4, 5]);
+        c.truncate(3);
+        assert_eq!((c.tokens(), c.remaining()), (vec![1, 2, 3], 3));
+        fill(&mut c, &[6]);
+        let mut straight = KvCache::with_prefix(&cfg(), d.freeze(), 4);
+        fill(&mut straight, &[3, 6]);
+        assert_eq!(rows(&c), rows(&straight));
+        c.truncate(0);
+        assert_eq!(c.tokens(), vec![1, 2]);
     }
 }

@@ -219,8 +219,8 @@ pub struct Scratch {
     max_rows: usize,
     max_seqs: usize,
     rows: Vec<RowInfo>,
-    /// Last row of each sequence in the batch.
-    last: Vec<usize>,
+    /// The rows whose logits are computed: the last `tail` of each sequence.
+    logit_rows: Vec<usize>,
     /// Next position of each sequence while the batch is placed.
     next: Vec<usize>,
     x: Vec<f32>,
@@ -335,13 +335,19 @@ impl Model {
 
     /// Scratch buffers for batches of up to `max_rows` rows over up to `max_seqs` sequences.
     pub fn scratch(&self, max_rows: usize, max_seqs: usize) -> Scratch {
+        self.scratch_tail(max_rows, max_seqs, 1)
+    }
+
+    /// [`Model::scratch`] with room for the logits after each of the last `tail` rows of
+    /// every sequence ([`Model::forward_tail`]: checking draft tokens).
+    pub fn scratch_tail(&self, max_rows: usize, max_seqs: usize, tail: usize) -> Scratch {
         let c = &self.cfg;
         let (r, widest) = (max_rows.max(1), c.hidden.max(c.q_dim()).max(c.ffn));
         Scratch {
             max_rows: r,
             max_seqs: max_seqs.max(1),
             rows: Vec::with_capacity(r),
-            last: Vec::with_capacity(max_seqs.max(1)),
+            logit_rows: Vec::with_capacity(max_seqs.max(1) * tail.max(1)),
             next: Vec::with_capacity(max_seqs.max(1)),
             x: vec![0.0; r * c.hidden],
             xb: vec![0.0; r * c.hidden.max(c.q_dim())],
@@ -353,7 +359,7 @@ impl Model {
             up: vec![0.0; r * c.ffn],
             act: vec![ActBlock::default(); r * widest / BLOCK],
             rope: vec![0.0; r * c.head_dim],
-            logits: Vec::with_capacity(max_seqs.max(1) * c.vocab),
+            logits: Vec::with_capacity(max_seqs.max(1) * tail.max(1) * c.vocab),
         }
     }
 
@@ -409,6 +415,21 @@ impl Model {
         hook: &mut dyn BlockHook,
         logits: bool,
     ) -> Result<(), ModelError> {
+        self.forward_tail(scratch, batch, caches, hook, usize::from(logits))
+    }
+
+    /// [`Model::forward`] with the logits after each of the last `tail` rows of every
+    /// sequence (each must have that many rows): `scratch.logits()` then holds `tail` rows
+    /// of `vocab` per sequence, in cache order, then row order. A decoding step that checks
+    /// draft tokens reads the model's choice after each of them from one pass.
+    pub fn forward_tail(
+        &self,
+        scratch: &mut Scratch,
+        batch: &[Row],
+        caches: &mut [&mut KvCache],
+        hook: &mut dyn BlockHook,
+        tail: usize,
+    ) -> Result<(), ModelError> {
         let (n, seqs) = (batch.len(), caches.len());
         if n > scratch.max_rows || seqs > scratch.max_seqs {
             return Err(ModelError::BatchTooLarge {
@@ -418,14 +439,29 @@ impl Model {
                 max_seqs: scratch.max_seqs,
             });
         }
+        scratch.logit_rows.clear();
+        if tail > 0 {
+            for seq in 0..seqs {
+                let first = scratch.logit_rows.len();
+                let rows = batch.iter().enumerate().filter(|(_, r)| r.seq == seq);
+                scratch
+                    .logit_rows
+                    .extend(rows.rev().take(tail).map(|(i, _)| i));
+                if scratch.logit_rows.len() - first != tail {
+                    return Err(ModelError::Batch(format!(
+                        "logits after the last {tail} rows of sequence {seq}, which has fewer"
+                    )));
+                }
+                scratch.logit_rows[first..].reverse();
+            }
+        }
         self.place_rows(scratch, batch, caches)?;
-        self.pool
-            .install(|| self.run(scratch, caches, hook, logits));
+        self.pool.install(|| self.run(scratch, caches, hook));
         Ok(())
     }
 
-    /// Checks the batch, reserves its positions in the caches and fills `scratch.rows`,
-    /// `scratch.last` and the embeddings in `scratch.x`.
+    /// Checks the batch, reserves its positions in the caches and fills `scratch.rows` and
+    /// the embeddings in `scratch.x`.
     fn place_rows(
         &self,
         s: &mut Scratch,
@@ -448,13 +484,11 @@ impl Model {
                 )));
             }
         }
-        s.last.clear();
         for (seq, cache) in caches.iter().enumerate() {
             let count = batch.iter().filter(|r| r.seq == seq).count();
-            let last = batch.iter().rposition(|r| r.seq == seq);
-            let Some(last) = last else {
+            if count == 0 {
                 return Err(ModelError::Batch(format!("sequence {seq} has no row")));
-            };
+            }
             if cache.kv_dim() != c.kv_dim() {
                 return Err(ModelError::Batch(format!(
                     "cache {seq} belongs to another model"
@@ -467,7 +501,6 @@ impl Model {
                     left: cache.remaining(),
                 });
             }
-            s.last.push(last);
         }
         s.rows.clear();
         s.next.clear();
@@ -491,13 +524,8 @@ impl Model {
         Ok(())
     }
 
-    fn run(
-        &self,
-        s: &mut Scratch,
-        caches: &mut [&mut KvCache],
-        hook: &mut dyn BlockHook,
-        logits: bool,
-    ) {
+    /// The decoder over the placed rows; the logits after the rows of `s.logit_rows`.
+    fn run(&self, s: &mut Scratch, caches: &mut [&mut KvCache], hook: &mut dyn BlockHook) {
         let c = &self.cfg;
         let (n, d, hd) = (s.rows.len(), c.hidden, c.head_dim);
         let (qd, kvd) = (c.q_dim(), c.kv_dim());
@@ -567,11 +595,11 @@ impl Model {
             hook.after_block(li, &s.rows, &mut s.x[..n * d]);
         }
         s.logits.clear();
-        if !logits {
+        let m = s.logit_rows.len();
+        if m == 0 {
             return;
         }
-        let m = s.last.len();
-        for (j, &r) in s.last.iter().enumerate() {
+        for (j, &r) in s.logit_rows.iter().enumerate() {
             rms_norm_rows(
                 &s.x[r * d..(r + 1) * d],
                 &self.output_norm,

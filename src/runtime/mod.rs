@@ -43,6 +43,9 @@ pub const DEFAULT_BANK_CAPACITY: usize = 4096;
 /// Rows per forward pass of a prompt: the tiled matmuls widen each weight group once per
 /// chunk, and each chunk costs the threads a few waits per block.
 const PREFILL_CHUNK: usize = 128;
+/// Draft tokens per pass on a GPU by default: its decoding passes cost their kernel
+/// launches, nearly whatever their rows (docs/decode.md, "Drafts").
+pub const GPU_MAX_DRAFT: usize = 6;
 
 /// Everything that can stop the runtime; each message says what to do.
 #[derive(Debug, thiserror::Error)]
@@ -126,6 +129,10 @@ pub struct RuntimeOptions {
     pub threads: usize,
     /// Tokens a plan may have (its end token excluded).
     pub max_plan_tokens: usize,
+    /// Draft tokens each decoding pass checks besides the chosen one (prompt lookup,
+    /// `decode::draft`): the plan is the same, in fewer passes. 0 turns drafts off; `None`
+    /// is the backend's default ([`RuntimeOptions::draft`]).
+    pub max_draft: Option<usize>,
     /// Closed loop: stop after this many actions.
     pub max_actions: Option<usize>,
     /// Tokens a task's part of the prompt (objects, observation, goal) may have.
@@ -142,6 +149,18 @@ pub struct RuntimeOptions {
     pub device_dtype: candle_core::DType,
 }
 
+impl RuntimeOptions {
+    /// Draft tokens per decoding pass: [`RuntimeOptions::max_draft`], or by default none on
+    /// the CPU, where a pass of several rows costs about what the passes it saves did
+    /// (docs/decode.md, "Drafts"), and [`GPU_MAX_DRAFT`] on a GPU.
+    pub fn draft(&self) -> usize {
+        self.max_draft.unwrap_or(match self.device {
+            Backend::Cpu => 0,
+            _ => GPU_MAX_DRAFT,
+        })
+    }
+}
+
 impl Default for RuntimeOptions {
     fn default() -> Self {
         Self {
@@ -152,6 +171,7 @@ impl Default for RuntimeOptions {
             without_memory: false,
             threads: 2,
             max_plan_tokens: 128,
+            max_draft: None,
             max_actions: None,
             max_task_tokens: 1024,
             bank_capacity: DEFAULT_BANK_CAPACITY,
@@ -196,8 +216,12 @@ pub struct PlanOutcome {
     /// Prompt tokens (the cached domain prefix included) and plan tokens.
     pub tokens_in: usize,
     pub tokens_out: usize,
-    /// Of `tokens_out`, the tokens the constraint forced (no choice made).
+    /// Of `tokens_out`, the tokens the constraint forced (no choice made), and those a
+    /// draft had guessed.
     pub forced: usize,
+    pub drafted: usize,
+    /// Decoding passes of the branches (after the plan marker's).
+    pub passes: usize,
     /// Composite procedures of R replaced by an entry of M+, and of M-.
     pub matched: (usize, usize),
     /// Branches decoded: 2 for contrastive planning, 1 for the one-branch ablations and
@@ -223,11 +247,13 @@ impl std::fmt::Display for PlanOutcome {
         let l = &self.latency;
         writeln!(
             f,
-            "; tokens: {} in, {} out ({} forced); ended: {:?}; procedures matched: {} in M+, \
-             {} in M-; branches decoded: {}",
+            "; tokens: {} in, {} out ({} forced, {} drafted; {} passes); ended: {:?}; \
+             procedures matched: {} in M+, {} in M-; branches decoded: {}",
             self.tokens_in,
             self.tokens_out,
             self.forced,
+            self.drafted,
+            self.passes,
             self.end,
             self.matched.0,
             self.matched.1,
@@ -445,6 +471,9 @@ impl Runtime {
             greedy.stop_after_actions(ends_line.clone(), n);
             contrastive.stop_after_actions(ends_line, n);
         }
+        for d in [&mut greedy, &mut contrastive] {
+            d.drafting(opts.draft(), longest + opts.max_task_tokens);
+        }
         // The prompt cache holds the task's rows after the domain's prefix, which every
         // branch then continues (one copy of the prompt however many branches); each branch
         // cache holds the plan marker and its plan.
@@ -477,7 +506,7 @@ impl Runtime {
         };
         Ok(Self {
             gpu,
-            scratch: model.scratch(PREFILL_CHUNK, branches),
+            scratch: model.scratch_tail(PREFILL_CHUNK, branches, opts.draft() + 1),
             pending: Pending::new(&shape, opts.pending),
             rec: Reconstruction::new(&shape),
             tok,
@@ -666,6 +695,7 @@ impl Runtime {
             hook,
             constraint.as_mut(),
             &self.stop,
+            &[known.prefix.tokens(), &tokens],
         )?;
         let t5 = Instant::now();
         if let Some(h) = self.hook.as_ref() {
@@ -688,6 +718,8 @@ impl Runtime {
             tokens_in: w0 + tokens.len(),
             tokens_out: d.tokens.len(),
             forced: d.forced,
+            drafted: d.drafted,
+            passes: d.forwards,
             matched,
             branches,
             end: d.stop,
@@ -752,6 +784,7 @@ impl Runtime {
             },
             constraint,
             &self.stop,
+            &[g.prefixes[di].tokens(), tokens],
         )?;
         let t5 = Instant::now();
         if codes.is_some() {
@@ -773,6 +806,8 @@ impl Runtime {
             tokens_in: g.prefixes[di].tokens().len() + tokens.len(),
             tokens_out: d.tokens.len(),
             forced: d.forced,
+            drafted: d.drafted,
+            passes: d.forwards,
             matched,
             branches,
             end: d.stop,
