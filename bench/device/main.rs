@@ -430,7 +430,10 @@ fn main() -> Result<()> {
         machine: nesypr::train::machine(),
         device: match a.backend {
             Backend::Cpu => format!("cpu, {} threads", a.threads),
-            Backend::Cuda(n) => format!("cuda:{n}, {:?}", a.dtype),
+            Backend::Cuda(n) => match dev.as_ref().and_then(device::name) {
+                Some(gpu) => format!("cuda:{n} ({gpu}), {:?}", a.dtype),
+                None => format!("cuda:{n}, {:?}", a.dtype),
+            },
         },
         commit: commit(),
         date: render::now_utc(),

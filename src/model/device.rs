@@ -98,6 +98,15 @@ pub fn memory_in_use(device: &Device) -> Option<usize> {
     }
 }
 
+/// The GPU's name (e.g. "NVIDIA H100 80GB HBM3"), for benchmark records; `None` on the CPU.
+pub fn name(device: &Device) -> Option<String> {
+    match device {
+        #[cfg(feature = "cuda")]
+        Device::Cuda(d) => d.cuda_stream().context().name().ok(),
+        _ => None,
+    }
+}
+
 /// One decoder block on the device; matrices as in the GGUF (out × in), q/k/v and
 /// gate/up fused into one matrix each.
 struct Block {
