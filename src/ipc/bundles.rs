@@ -46,6 +46,8 @@ impl Bundles {
                 threads: cfg.threads,
                 max_plan_tokens: cfg.max_plan_tokens,
                 max_actions: cfg.max_actions,
+                device: cfg.backend()?,
+                max_draft: cfg.max_draft,
                 ..RuntimeOptions::default()
             };
             let rt = Runtime::open(dir, opts).map_err(|e| err(&e))?;

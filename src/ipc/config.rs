@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use super::IpcError;
+use crate::model::device::Backend;
 
 /// `nesypr serve --config FILE`. Relative paths are relative to the config file's folder.
 #[derive(Debug, Clone, Deserialize)]
@@ -34,6 +35,14 @@ pub struct DaemonConfig {
     /// Most actions of one plan (none: only the token limit).
     #[serde(default)]
     pub max_actions: Option<usize>,
+    /// Where the model runs: `cpu` (our kernels) or `cuda[:N]` (a build with
+    /// `--features cuda`, docs/device.md), as `nesypr plan --device`.
+    #[serde(default = "default_device")]
+    pub device: String,
+    /// Draft tokens per decoding pass (docs/decode.md, "Drafts"); none: the device's
+    /// default (0 on the CPU, 6 on a GPU).
+    #[serde(default)]
+    pub max_draft: Option<usize>,
     /// Plan requests waiting for the planner; one more is answered `Busy`.
     #[serde(default = "default_queue")]
     pub queue: usize,
@@ -53,6 +62,9 @@ pub struct DaemonConfig {
 
 fn default_instance() -> String {
     "nesypr".into()
+}
+fn default_device() -> String {
+    "cpu".into()
 }
 fn default_constrain() -> String {
     "grammar".into()
@@ -134,7 +146,18 @@ impl DaemonConfig {
             ));
         }
         super::services::check_instance(&c.instance).map_err(|e| bad(e.to_string()))?;
+        c.backend().map_err(bad)?;
         Ok(c)
+    }
+
+    /// The parsed `device`.
+    pub fn backend(&self) -> Result<Backend, String> {
+        self.device.parse().map_err(|_| {
+            format!(
+                "`device` is \"{}\", expected \"cpu\", \"cuda\" or \"cuda:N\"",
+                self.device
+            )
+        })
     }
 }
 
@@ -172,5 +195,20 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("instance"), "{e}");
+        let e = DaemonConfig::parse(
+            "bundles = [\"m\"]\nbanks_dir = \"b\"\ndevice = \"gpu\"\n",
+            p,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("expected \"cpu\", \"cuda\""), "{e}");
+        let c = DaemonConfig::parse(
+            "bundles = [\"m\"]\nbanks_dir = \"b\"\ndevice = \"cuda:1\"\n",
+            p,
+        )
+        .unwrap();
+        assert_eq!(
+            (c.backend().unwrap(), c.max_draft),
+            (Backend::Cuda(1), None)
+        );
     }
 }
