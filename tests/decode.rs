@@ -220,19 +220,8 @@ impl BlockHook for Weaken {
     }
 }
 
+/// A plan decoded on `m` after `prompt`, with drafts of up to `draft` tokens (0: none).
 fn run(
-    m: &Model,
-    tok: &Tokenizer,
-    prompt: &[u32],
-    rule: Rule,
-    c: Option<&mut Constraint>,
-    hook: &mut dyn BlockHook,
-) -> Decoded {
-    run_drafted(m, tok, prompt, rule, c, hook, 0)
-}
-
-/// [`run`] with drafts of up to `draft` tokens.
-fn run_drafted(
     m: &Model,
     tok: &Tokenizer,
     prompt: &[u32],
@@ -294,7 +283,7 @@ fn the_decoding_loop_on_the_model() {
 
     // Two equal branches in one batch with ϑ = 1 (V_head = {argmax p+}) decode exactly as
     // greedy on one branch: the shared prompt and the batch of two change nothing.
-    let greedy = run(&m, &tok, &prompt, Rule::Greedy, None, &mut ());
+    let greedy = run(&m, &tok, &prompt, Rule::Greedy, None, &mut (), 0);
     let cp = run(
         &m,
         &tok,
@@ -302,6 +291,7 @@ fn the_decoding_loop_on_the_model() {
         Rule::Contrastive { theta: 1.0 },
         None,
         &mut (),
+        0,
     );
     assert_eq!(greedy.tokens, cp.tokens);
     assert!(!greedy.tokens.is_empty());
@@ -316,7 +306,7 @@ fn the_decoding_loop_on_the_model() {
         let first = *c.allowed().iter().find(|&&x| x != end).unwrap();
         c.advance(first).unwrap();
         let started: Vec<u32> = prompt.iter().copied().chain([first]).collect();
-        let mut d = run(&m, &tok, &started, Rule::Greedy, Some(&mut c), &mut ());
+        let mut d = run(&m, &tok, &started, Rule::Greedy, Some(&mut c), &mut (), 0);
         assert!(
             d.forced > 0,
             "{mode:?}: no token was forced: {d:?} {:?}",
@@ -372,6 +362,7 @@ fn the_decoding_loop_on_the_model() {
         Rule::Contrastive { theta: THETA },
         Some(&mut c),
         &mut Weaken,
+        0,
     );
     let (text, v) = check(&t, &tok, &d);
     assert!(v.failure.is_none(), "{text}");
@@ -402,7 +393,7 @@ fn drafts_change_no_plan_only_the_passes() {
         for mode in [None, Some(Mode::Grammar), Some(Mode::Applicable)] {
             let decode = |draft: usize| {
                 let mut c = mode.map(|mode| Constraint::new(&a, &t, mode));
-                run_drafted(&m, &tok, &prompt, rule, c.as_mut(), &mut Weaken, draft)
+                run(&m, &tok, &prompt, rule, c.as_mut(), &mut Weaken, draft)
             };
             let (plain, fast) = (decode(0), decode(6));
             let why = format!("{rule:?} {mode:?}: {:?}", tok.decode(&plain.tokens));
