@@ -1,7 +1,8 @@
 //! The runtime on the real bundle (models/minecraft), the real GGUF and PDDLGym minecraft
 //! test problems: a plan comes back validated with its latency split; feedback puts the
 //! plan's procedures into the right bank, and a bank file reopens with them; a task whose
-//! procedures match M- decodes two branches; bad requests are clear errors.
+//! procedures match M- decodes two branches; bad requests are clear errors; drafts change no
+//! plan.
 
 use std::path::{Path, PathBuf};
 
@@ -178,4 +179,43 @@ fn a_bank_file_of_another_bundle_is_refused() {
     };
     let e = Runtime::open(&bundle(), bad).err().expect("refused");
     assert!(e.to_string().contains("without-cp"), "{e}");
+}
+
+/// Drafts on the CPU path change no plan: the same texts, problem after problem, with
+/// feedback after each (so the banks, and from the second problem on the two contrastive
+/// branches, evolve alike), the memory module reading R+ and R- in every pass.
+#[test]
+fn drafts_change_no_plan_of_the_runtime() {
+    let opts = |draft| RuntimeOptions {
+        max_plan_tokens: 48,
+        max_draft: Some(draft),
+        ..RuntimeOptions::default()
+    };
+    let (mut plain, mut fast) = (
+        Runtime::open(&bundle(), opts(0)).unwrap(),
+        Runtime::open(&bundle(), opts(4)).unwrap(),
+    );
+    let (mut drafted, mut contrastive) = (0, 0);
+    for i in 0..4 {
+        let (d, p) = minecraft(i);
+        let (a, b) = (
+            plain.plan(i as u64, &d, &p).unwrap(),
+            fast.plan(i as u64, &d, &p).unwrap(),
+        );
+        assert_eq!((&a.text, a.branches), (&b.text, b.branches), "problem {i}");
+        assert_eq!(a.drafted, 0);
+        assert!(
+            b.passes <= a.passes,
+            "problem {i}: {} vs {} passes",
+            b.passes,
+            a.passes
+        );
+        drafted += b.drafted;
+        contrastive += usize::from(b.branches == 2);
+        for rt in [&mut plain, &mut fast] {
+            rt.feedback(i as u64, a.success()).unwrap();
+        }
+    }
+    assert!(drafted > 0, "no draft was ever taken");
+    assert!(contrastive > 0, "no plan decoded two branches");
 }
