@@ -110,3 +110,23 @@ impl Planner for Bundles {
         Ok(None)
     }
 }
+
+#[cfg(all(test, not(feature = "cuda")))]
+mod tests {
+    use super::*;
+
+    /// A build without CUDA refuses a config that asks for the GPU, and says how to rebuild.
+    #[test]
+    fn a_cuda_config_on_a_cpu_build_says_how_to_rebuild() {
+        let dir = tempfile::tempdir().unwrap();
+        let bundle = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minecraft");
+        let text = format!(
+            "bundles = [{:?}]\nbanks_dir = {:?}\ndevice = \"cuda\"\n",
+            bundle,
+            dir.path()
+        );
+        let cfg = DaemonConfig::parse(&text, &dir.path().join("serve.toml")).unwrap();
+        let e = Bundles::open(&cfg).err().expect("refused");
+        assert!(e.contains("--features cuda"), "{e}");
+    }
+}
