@@ -58,6 +58,10 @@ struct EvalArgs {
     /// The GPU path's weight type: f16, bf16 or f32.
     #[arg(long, default_value = "f16")]
     dtype: String,
+    /// Draft tokens checked per decoding pass (docs/decode.md); default: none on the CPU,
+    /// 6 on a GPU.
+    #[arg(long)]
+    draft: Option<usize>,
     /// Orders (seeds 0..N) per task set (default: the paper's, 9 or 4).
     #[arg(long)]
     seeds: Option<usize>,
@@ -712,6 +716,7 @@ fn eval_options(a: &EvalArgs, command: String) -> Result<eval::EvalOptions> {
         max_task_tokens: a.max_task_tokens,
         device: a.device.clone(),
         dtype: a.dtype.clone(),
+        max_draft: a.draft,
     };
     Ok(eval::EvalOptions {
         agent: eval::AgentSpec::parse(&args, &suite)?,

@@ -49,6 +49,10 @@ pub enum AgentSpec {
         /// The GPU path's weight type (f16, bf16, f32).
         #[serde(default = "f16")]
         dtype: String,
+        /// Draft tokens per decoding pass (none: the device's default; runs recorded
+        /// before drafts lack it and ran none).
+        #[serde(default)]
+        max_draft: Option<usize>,
     },
     /// The symbolic planner: satisficing (lazy GBFS, h_FF) or optimal (A*, LM-cut),
     /// within `timeout_s` per plan.
@@ -118,6 +122,7 @@ impl AgentSpec {
                 max_task_tokens,
                 device,
                 dtype,
+                max_draft,
             } => {
                 let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
                 let adapter = crate::bundle::Manifest::read(bundle)
@@ -149,6 +154,7 @@ impl AgentSpec {
                     max_actions: (mode == Loop::Closed).then_some(1),
                     device: device.parse().map_err(|e| bad(&e))?,
                     device_dtype: dtype.parse().map_err(|e| bad(&e))?,
+                    max_draft: *max_draft,
                     ..RuntimeOptions::default()
                 };
                 Ok(Box::new(RuntimeAgent::open(bundle, opts)?))
@@ -808,6 +814,8 @@ pub struct AgentArgs {
     /// `cpu` or `cuda[:N]`.
     pub device: String,
     pub dtype: String,
+    /// Draft tokens per decoding pass (none: the device's default).
+    pub max_draft: Option<usize>,
 }
 
 impl AgentSpec {
@@ -866,6 +874,7 @@ impl AgentSpec {
             max_task_tokens: args.max_task_tokens,
             device: args.device.clone(),
             dtype: args.dtype.clone(),
+            max_draft: args.max_draft,
         })
     }
 }
@@ -943,6 +952,7 @@ mod tests {
             max_task_tokens: 1024,
             device: "cpu".into(),
             dtype: "f16".into(),
+            max_draft: None,
         }
     }
 
