@@ -14,7 +14,7 @@
 //!
 //! Usage: cargo bench --bench device -- [--device cpu|cuda] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
-//!   [--check] [--bundle DIR] [--max-task-tokens N] [--draft N] [--out FILE]
+//!   [--check] [--bundle DIR] [--max-task-tokens N] [--draft N] [--no-graphs] [--out FILE]
 
 mod render;
 
@@ -85,6 +85,9 @@ pub struct PlanRow {
     /// Branches decoded (the CPU runtime runs one while R+ = R-).
     pub branches: usize,
     pub success: bool,
+    /// The plan's text, so that two runs compare plan by plan (runs before it lack it).
+    #[serde(default)]
+    pub plan: String,
     /// With --check: the CPU path's plan is the same token for token.
     pub same_plan_as_cpu: Option<bool>,
     /// With --check: max |Δ| and ‖Δ‖/‖cpu‖ of the base model's logits after the whole
@@ -128,6 +131,8 @@ struct Args {
     max_task_tokens: usize,
     /// Draft tokens per decoding pass (0: none; default: the backend's).
     draft: Option<usize>,
+    /// On CUDA, decoding passes replayed as graphs (`--no-graphs`: launched one by one).
+    graphs: bool,
 }
 
 fn parse() -> Result<Option<Args>> {
@@ -144,6 +149,7 @@ fn parse() -> Result<Option<Args>> {
         bundle: Path::new(env!("CARGO_MANIFEST_DIR")).join("models/minecraft"),
         max_task_tokens: RuntimeOptions::default().max_task_tokens,
         draft: None,
+        graphs: true,
     };
     let mut it = std::env::args().skip(1);
     let mut render: Vec<PathBuf> = Vec::new();
@@ -176,6 +182,7 @@ fn parse() -> Result<Option<Args>> {
             "--bundle" => a.bundle = value()?.into(),
             "--max-task-tokens" => a.max_task_tokens = value()?.parse()?,
             "--draft" => a.draft = Some(value()?.parse()?),
+            "--no-graphs" => a.graphs = false,
             "--render" => render.extend(it.by_ref().filter(|f| f != "--bench").map(PathBuf::from)),
             "--bench" => {}
             _ => bail!("unknown flag {flag} (see the doc comment of bench/device/main.rs)"),
@@ -283,12 +290,21 @@ fn runtime(a: &Args, device: Backend, ablation: Ablation) -> Result<Runtime> {
         max_draft: a.draft,
         device,
         device_dtype: a.dtype,
+        device_graphs: a.graphs,
         ..RuntimeOptions::default()
     };
     Ok(Runtime::open(&a.bundle, opts)?)
 }
 
 fn main() -> Result<()> {
+    // The runtime's warnings (a decoding pass that could not be captured as a graph).
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let Some(a) = parse()? else { return Ok(()) };
     let load0 = Instant::now();
     let bundle = Bundle::open(&a.bundle, None)?.0;
@@ -395,6 +411,7 @@ fn main() -> Result<()> {
                     drafted: out.drafted,
                     branches: out.branches,
                     success: out.success(),
+                    plan: out.text.clone(),
                     same_plan_as_cpu: cpu_out.as_ref().map(|c| c.text == out.text),
                     logits_max_abs: cmp.map(|c| c.0),
                     logits_rel_norm: cmp.map(|c| c.1),
@@ -439,7 +456,7 @@ fn main() -> Result<()> {
         date: render::now_utc(),
         load_average_at_start: load_avg.trim().to_string(),
         settings: format!(
-            "every {}th test problem (sorted by path){}, one runtime per rule with feedback from the validator after each plan (banks in memory, start empty), mode none, max {MAX_TOKENS} tokens, drafts of up to {} tokens, rules {:?}",
+            "every {}th test problem (sorted by path){}, one runtime per rule with feedback from the validator after each plan (banks in memory, start empty), mode none, max {MAX_TOKENS} tokens, drafts of up to {} tokens{}, rules {:?}",
             a.every,
             a.limit
                 .map_or(String::new(), |l| format!(", at most {l} per suite")),
@@ -449,6 +466,11 @@ fn main() -> Result<()> {
                 ..RuntimeOptions::default()
             }
             .draft(),
+            match (a.backend, a.graphs) {
+                (Backend::Cpu, _) => "",
+                (_, true) => ", decoding passes as CUDA graphs",
+                (_, false) => ", no CUDA graphs",
+            },
             a.rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>(),
         ),
         bundle: format!("{} ({})", a.bundle.display(), bundle.manifest.fingerprint),

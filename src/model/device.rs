@@ -11,6 +11,7 @@
 //! (`llama::Model`, our own quantized kernels) is not touched; on candle's CPU device this
 //! forward serves as a check of the GPU code without a GPU (tests/device.rs).
 
+use std::collections::HashMap;
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
@@ -44,7 +45,14 @@ pub enum DeviceError {
     CacheFull { need: usize, left: usize },
     #[error("device state: {0}")]
     Use(String),
+    #[error("CUDA graph: {0}")]
+    Graph(String),
 }
+
+/// Rows of a decoding pass up to which it runs with fixed shapes and, on CUDA, as a
+/// replayed graph: the chosen token and its drafts (`runtime::GPU_MAX_DRAFT` = 6), with
+/// room for a token the constraint forces.
+pub const GRAPH_MAX_ROWS: usize = 8;
 
 /// Where a model runs: our own CPU kernels, or the candle forward on CUDA device N.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -417,8 +425,11 @@ impl DeviceModel {
                         .map(|_| z(&[max_prompt.max(1), d]))
                         .collect::<Result<_, _>>()?,
                     seen: 0,
-                    m: Vec::with_capacity(l),
-                    keys: Vec::with_capacity(l),
+                    written: false,
+                    m: (0..l).map(|_| z(&[s, d])).collect::<Result<_, _>>()?,
+                    keys: (0..l)
+                        .map(|_| z(&[s, mem.cfg.key_dim]))
+                        .collect::<Result<_, _>>()?,
                     r: (0..l)
                         .map(|_| z(&[batch, s, d]))
                         .collect::<Result<_, _>>()?,
@@ -438,6 +449,9 @@ impl DeviceModel {
             memory,
             logits: Vec::with_capacity(batch * c.vocab),
             mask: Vec::new(),
+            graphs: self.device.is_cuda(),
+            columns: Tensor::arange(0, capacity as u32, &self.device)?.unsqueeze(0)?,
+            passes: HashMap::new(),
         })
     }
 
@@ -498,6 +512,10 @@ struct MemState {
     prompt: Vec<Tensor>,
     /// Prompt rows stashed so far.
     seen: usize,
+    /// Whether M and its keys are those of the prompt read last.
+    written: bool,
+    /// Per memory layer: M (S × D) and its read keys (S × a), written in place so that a
+    /// replayed decoding pass (which holds their addresses) reads the current ones.
     m: Vec<Tensor>,
     keys: Vec<Tensor>,
     /// Per memory layer: B × S × D.
@@ -525,6 +543,73 @@ pub struct DeviceState {
     logits: Vec<f32>,
     /// The causal mask of a multi-row forward, rebuilt in place.
     mask: Vec<f32>,
+    /// Whether decoding passes run with their positions on the device
+    /// ([`DeviceState::set_graphs`]).
+    graphs: bool,
+    /// 0..capacity (1 × capacity, u32): the positions the device-built mask compares.
+    columns: Tensor,
+    /// The fixed-shape decoding passes met so far, by (rows, logits rows).
+    passes: HashMap<(usize, usize), Replay>,
+}
+
+/// Where a forward pass's rows sit in the sequences.
+enum Positions {
+    /// At `pos..pos + t`, known on the host: attention reads the first `pos + t`
+    /// positions, the rows' keys and values go there by offset.
+    Host { pos: usize },
+    /// At the positions in `pos` (t u32 on the device): attention reads the whole cache
+    /// under a mask built on the device, keys and values are scattered there. The shapes
+    /// do not depend on the position, so a CUDA graph can replay the pass.
+    Device { pos: Tensor },
+}
+
+/// Where a pass writes its keys and values in the cache.
+enum KvWrite {
+    At(usize),
+    /// The position of every element (B × KV × t × hd, u32).
+    Slots(Tensor),
+}
+
+/// One fixed-shape decoding pass: its input and output buffers, whose addresses a captured
+/// graph holds, and on CUDA how far it is from being one.
+struct Replay {
+    /// The rows' tokens, then their positions (2t u32), written before each run.
+    inputs: Tensor,
+    /// The logits after the last rows: (B · tail) × vocab, f32.
+    out: Tensor,
+    #[cfg(feature = "cuda")]
+    stage: Stage,
+}
+
+/// A pass's way to a graph: the first run fills candle's cache of kernel parameters
+/// (capture may not copy from the host), the second is captured, the rest replay it.
+#[cfg(feature = "cuda")]
+enum Stage {
+    Cold,
+    Warm,
+    Captured(Graph),
+}
+
+/// A captured decoding pass.
+#[cfg(feature = "cuda")]
+struct Graph(candle_core::cuda::cudarc::driver::CudaGraph);
+
+// SAFETY: CUDA graph objects are not internally synchronized and ask only that no two
+// threads use one at once; a `Graph` is reached only through its state's `&mut self`.
+// Its stream is the per-thread default stream, so it runs on the thread that launches it,
+// as candle's own launches do.
+#[cfg(feature = "cuda")]
+unsafe impl Send for Graph {}
+
+impl Replay {
+    fn new(dev: &Device, t: usize, rows: usize, vocab: usize) -> Result<Self, DeviceError> {
+        Ok(Self {
+            inputs: Tensor::zeros(2 * t, DType::U32, dev)?,
+            out: Tensor::zeros((rows, vocab), DType::F32, dev)?,
+            #[cfg(feature = "cuda")]
+            stage: Stage::Cold,
+        })
+    }
 }
 
 impl DeviceState {
@@ -613,8 +698,7 @@ impl DeviceState {
             ms.write_from = from;
             ms.plan_start = start;
             ms.seen = 0;
-            ms.m.clear();
-            ms.keys.clear();
+            ms.written = false;
         }
         if !body.is_empty() {
             self.forward(model, body, false)?;
@@ -646,9 +730,10 @@ impl DeviceState {
             for (o, &k) in ms.codes[i * s * q..(i + 1) * s * q].iter_mut().zip(&codes) {
                 *o = k as u8;
             }
-            ms.keys.push(read_keys(&p, &m)?);
-            ms.m.push(m);
+            ms.keys[i].slice_set(&read_keys(&p, &m)?, 0, 0)?;
+            ms.m[i].slice_set(&m, 0, 0)?;
         }
+        ms.written = true;
         for b in 0..self.batch {
             let codes = ms.codes.clone();
             Self::set_r(ms, mem, &model.device, b, &codes)?;
@@ -696,6 +781,15 @@ impl DeviceState {
             r.slice_set(&units.unsqueeze(0)?, 0, seq)?;
         }
         Ok(())
+    }
+
+    /// Decoding passes of up to [`GRAPH_MAX_ROWS`] plan rows with their positions on the
+    /// device, so that their shapes do not change along the plan; on CUDA each is then
+    /// captured once as a graph and replayed (one launch in place of some 800 kernel
+    /// launches; docs/device.md, "Graphs"), elsewhere it runs eagerly (how the tests check
+    /// it without a GPU). On by default on CUDA devices.
+    pub fn set_graphs(&mut self, on: bool) {
+        self.graphs = on;
     }
 
     /// "w/o the procedure-book": the reads use M in place of R.
@@ -753,7 +847,7 @@ impl DeviceState {
         let reads = match &self.memory {
             Some(ms) if pos + t <= ms.plan_start => false,
             Some(ms) if pos >= ms.plan_start => {
-                if ms.m.is_empty() {
+                if !ms.written {
                     return Err(DeviceError::Use(
                         "plan rows before the prompt was read".into(),
                     ));
@@ -777,11 +871,167 @@ impl DeviceState {
             }
             _ => false,
         };
-        let dev = &model.device;
+        if self.replays(tail, t, pos >= self.plan_start) {
+            self.replay(model, tokens, tail, reads, adapts)?;
+        } else {
+            let ids = Tensor::from_slice(tokens, t, &model.device)?;
+            let x = self.blocks(model, &ids, &Positions::Host { pos }, reads, adapts)?;
+            self.logits.clear();
+            if tail > 0 {
+                let l = model
+                    .head(&x, b, t, tail)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?;
+                self.logits.extend_from_slice(&l);
+            }
+        }
+        if let Some(ms) = &mut self.memory
+            && !reads
+        {
+            ms.seen += t;
+        }
+        self.len += t;
+        Ok(())
+    }
+
+    /// Whether a pass of `t` rows with the logits of the last `tail` runs with its
+    /// positions on the device ([`DeviceState::set_graphs`]): a decoding pass (`plan`: the
+    /// plan rows, which neither stash prompt rows nor change shape with the position).
+    fn replays(&self, tail: usize, t: usize, plan: bool) -> bool {
+        let book = self.memory.as_ref().is_none_or(|ms| !ms.without_book);
+        self.graphs && plan && book && tail > 0 && t <= GRAPH_MAX_ROWS
+    }
+
+    /// A decoding pass with its rows' tokens and positions in a device buffer (see
+    /// [`DeviceState::set_graphs`]): the buffers of the pass's shape, written, run, read.
+    fn replay(
+        &mut self,
+        model: &DeviceModel,
+        tokens: &[u32],
+        tail: usize,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<(), DeviceError> {
+        let (t, dev) = (tokens.len(), &model.device);
+        let mut rows = [0u32; 2 * GRAPH_MAX_ROWS];
+        rows[..t].copy_from_slice(tokens);
+        for (i, p) in rows[t..2 * t].iter_mut().enumerate() {
+            *p = (self.len + i) as u32;
+        }
+        let key = (t, tail);
+        let mut r = match self.passes.remove(&key) {
+            Some(r) => r,
+            None => Replay::new(dev, t, self.batch * tail, model.cfg.vocab)?,
+        };
+        let ran = r
+            .inputs
+            .slice_set(&Tensor::from_slice(&rows[..2 * t], 2 * t, dev)?, 0, 0)
+            .map_err(DeviceError::from)
+            .and_then(|()| self.run(model, &mut r, reads, adapts))
+            .and_then(|()| Ok(r.out.flatten_all()?.to_vec1::<f32>()?));
+        self.passes.insert(key, r);
+        self.logits.clear();
+        self.logits.extend_from_slice(&ran?);
+        Ok(())
+    }
+
+    /// The pass of `r`, its kernels launched one by one: the logits into `r.out`.
+    fn pass(
+        &mut self,
+        model: &DeviceModel,
+        r: &Replay,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<(), DeviceError> {
+        let t = r.inputs.dims1()? / 2;
+        let ids = r.inputs.narrow(0, 0, t)?;
+        let at = Positions::Device {
+            pos: r.inputs.narrow(0, t, t)?,
+        };
+        let x = self.blocks(model, &ids, &at, reads, adapts)?;
+        let tail = r.out.dims()[0] / self.batch;
+        r.out
+            .slice_set(&model.head(&x, self.batch, t, tail)?, 0, 0)?;
+        Ok(())
+    }
+
+    /// Runs the pass of `r`: eagerly off CUDA.
+    #[cfg(not(feature = "cuda"))]
+    fn run(
+        &mut self,
+        model: &DeviceModel,
+        r: &mut Replay,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<(), DeviceError> {
+        self.pass(model, r, reads, adapts)
+    }
+
+    /// Runs the pass of `r` on CUDA: eagerly (filling candle's parameter cache), then
+    /// captured, then replayed. A pass that cannot be captured runs eagerly, and this
+    /// state stops trying (with a warning): the plan is the same, only slower.
+    #[cfg(feature = "cuda")]
+    fn run(
+        &mut self,
+        model: &DeviceModel,
+        r: &mut Replay,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<(), DeviceError> {
+        use candle_core::cuda::cudarc::driver::sys;
+        let Device::Cuda(cd) = &model.device else {
+            return self.pass(model, r, reads, adapts);
+        };
+        let graph_err = |e: &dyn std::fmt::Display| DeviceError::Graph(e.to_string());
+        if let Stage::Captured(g) = &r.stage {
+            return g.0.launch().map_err(|e| graph_err(&e));
+        }
+        let _cache = cd.enable_cuda_graph_htod_cache();
+        if let Stage::Cold = r.stage {
+            r.stage = Stage::Warm;
+            return self.pass(model, r, reads, adapts);
+        }
+        let stream = cd.cuda_stream();
+        let captured = stream
+            .begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL)
+            .map_err(|e| graph_err(&e))
+            .and_then(|()| {
+                let ran = self.pass(model, r, reads, adapts);
+                let graph = stream.end_capture(sys::CUgraphInstantiate_flags(0));
+                ran?;
+                graph
+                    .map_err(|e| graph_err(&e))?
+                    .ok_or_else(|| graph_err(&"an empty capture"))
+            });
+        match captured {
+            Ok(g) => {
+                g.launch().map_err(|e| graph_err(&e))?;
+                r.stage = Stage::Captured(Graph(g));
+                Ok(())
+            }
+            Err(e) => {
+                tracing::warn!("decoding passes run without CUDA graphs: {e}");
+                self.graphs = false;
+                self.pass(model, r, reads, adapts)
+            }
+        }
+    }
+
+    /// The blocks over the rows `ids` (t of them, every sequence), at `at`: the residual
+    /// stream after the last block, B·t × D.
+    fn blocks(
+        &mut self,
+        model: &DeviceModel,
+        ids: &Tensor,
+        at: &Positions,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<Tensor, DeviceError> {
+        let c = &model.cfg;
+        let (b, t) = (self.batch, ids.dims1()?);
         let (d, hd, heads, kvh) = (c.hidden, c.head_dim, c.heads, c.kv_heads);
         let group = heads / kvh;
-        let ids = Tensor::from_slice(tokens, t, dev)?;
-        let mut x = model.embed.index_select(&ids, 0)?; // t × D
+        let mut x = model.embed.index_select(ids, 0)?; // t × D
         if b > 1 {
             x = x
                 .unsqueeze(0)?
@@ -789,21 +1039,51 @@ impl DeviceState {
                 .contiguous()?
                 .reshape((b * t, d))?;
         }
-        let cos = model.cos.narrow(0, pos, t)?;
-        let sin = model.sin.narrow(0, pos, t)?;
-        let n = pos + t;
-        let mask = if t > 1 {
-            // Row (g, i) of a KV group attends to positions ≤ pos + i.
-            self.mask.clear();
-            for _ in 0..group {
-                for i in 0..t {
-                    self.mask
-                        .extend((0..n).map(|j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }));
-                }
+        // Rotary tables of the rows, the positions attention reads, the additive mask
+        // (group·t × n) and where the rows' keys and values go.
+        let (cos, sin, n, mask, write) = match at {
+            Positions::Host { pos } => {
+                let n = pos + t;
+                let mask = if t > 1 {
+                    // Row (g, i) of a KV group attends to positions ≤ pos + i.
+                    self.mask.clear();
+                    for _ in 0..group {
+                        for i in 0..t {
+                            self.mask.extend(
+                                (0..n).map(|j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }),
+                            );
+                        }
+                    }
+                    let m = Tensor::from_slice(&self.mask, (group * t, n), &model.device)?;
+                    Some(m.to_dtype(model.dtype)?)
+                } else {
+                    None
+                };
+                let cos = model.cos.narrow(0, *pos, t)?;
+                let sin = model.sin.narrow(0, *pos, t)?;
+                (cos, sin, n, mask, KvWrite::At(*pos))
             }
-            Some(Tensor::from_slice(&self.mask, (group * t, n), dev)?.to_dtype(model.dtype)?)
-        } else {
-            None
+            Positions::Device { pos } => {
+                // The whole cache, positions after a row's own masked out (weight 0, as
+                // −∞ gives: exp(−10⁴ − max) is 0 in f32).
+                let rows = pos
+                    .unsqueeze(0)?
+                    .broadcast_as((group, t))?
+                    .contiguous()?
+                    .reshape((group * t, 1))?;
+                let mask = self
+                    .columns
+                    .broadcast_le(&rows)?
+                    .to_dtype(model.dtype)?
+                    .affine(1e4, -1e4)?;
+                let slots = pos
+                    .reshape((1, 1, t, 1))?
+                    .broadcast_as((b, kvh, t, hd))?
+                    .contiguous()?;
+                let cos = model.cos.index_select(pos, 0)?;
+                let sin = model.sin.index_select(pos, 0)?;
+                (cos, sin, self.capacity, Some(mask), KvWrite::Slots(slots))
+            }
         };
         let rope_fn = match c.rope_style {
             RopeStyle::Interleaved => rope_i,
@@ -827,8 +1107,16 @@ impl DeviceState {
             let q = rope_fn(&split(0, qd, heads)?, &cos, &sin)?; // b × H × t × hd
             let k = rope_fn(&split(qd, kvd, kvh)?, &cos, &sin)?; // b × KV × t × hd
             let v = split(qd + kvd, kvd, kvh)?;
-            self.k[li].slice_set(&k, 2, pos)?;
-            self.v[li].slice_set(&v, 2, pos)?;
+            match &write {
+                KvWrite::At(pos) => {
+                    self.k[li].slice_set(&k, 2, *pos)?;
+                    self.v[li].slice_set(&v, 2, *pos)?;
+                }
+                KvWrite::Slots(s) => {
+                    self.k[li].scatter_set(s, &k, 2)?;
+                    self.v[li].scatter_set(s, &v, 2)?;
+                }
+            }
             let keys = self.k[li].narrow(2, 0, n)?; // b × KV × n × hd
             let values = self.v[li].narrow(2, 0, n)?;
             // The heads of a KV group as rows of one product: b × KV × (group·t) × hd.
@@ -854,21 +1142,7 @@ impl DeviceState {
                 x = ad.apply(li, x, d, model.dtype)?;
             }
         }
-        if let Some(ms) = &mut self.memory
-            && !reads
-        {
-            ms.seen += t;
-        }
-        self.len += t;
-        self.logits.clear();
-        if tail > 0 {
-            let l = model
-                .head(&x, b, t, tail)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            self.logits.extend_from_slice(&l);
-        }
-        Ok(())
+        Ok(x)
     }
 
     /// After block `li`: stashes the prompt rows (writing rows) or reads memory (plan rows).
@@ -1088,6 +1362,55 @@ mod tests {
         assert!(max_diff(&[l[v..].to_vec()], &[one[0].clone()]) > 1e-3);
         assert!(st.set_procedure(&dev, 2, &other).is_err());
         assert!(st.set_procedure(&dev, 0, &other[1..]).is_err());
+    }
+
+    /// Two plans of decoding passes (one row, drafts of three with all logits, two
+    /// rejected, forced pairs with the last logits), with graphs' fixed-shape passes or not.
+    fn passes(model: &DeviceModel, graphs: bool) -> Vec<Vec<f32>> {
+        let (tokens, start) = example();
+        let mut st = model.state(2, tokens.len() + 8, 32).unwrap();
+        st.set_graphs(graphs);
+        let mut out = Vec::new();
+        for shift in [0, 3] {
+            st.reset(None).unwrap();
+            st.prompt(model, &tokens[shift..=start]).unwrap();
+            st.start(model, tokens[start]).unwrap();
+            out.push(st.logits().to_vec());
+            let plan = &tokens[start + 1..];
+            st.forward(model, &plan[..1], true).unwrap();
+            out.push(st.logits().to_vec());
+            st.forward_tail(model, &plan[1..4], 3).unwrap();
+            out.push(st.logits().to_vec());
+            st.truncate(st.len() - 2);
+            st.forward_tail(model, &plan[2..4], 1).unwrap();
+            out.push(st.logits().to_vec());
+            st.forward(model, &plan[4..5], true).unwrap();
+            out.push(st.logits().to_vec());
+        }
+        out
+    }
+
+    #[test]
+    fn fixed_shape_passes_equal_host_positioned_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiny.gguf");
+        tiny_gguf(&path, 9);
+        let g = GgufFile::open(&path).unwrap();
+        let cfg = tiny_cfg();
+        let memory = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 4)).unwrap();
+        let acfg = tiny_adapter_cfg();
+        let adapter = MemoryWeights::from_tensors(acfg.clone(), &live_weights(&acfg, 5)).unwrap();
+        for w in [None, Some(&memory), Some(&adapter)] {
+            let dev = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, 64).unwrap();
+            let (host, fixed) = (passes(&dev, false), passes(&dev, true));
+            assert_eq!(host.len(), fixed.len());
+            for (a, b) in host.iter().zip(&fixed) {
+                assert_eq!(a.len(), b.len());
+                assert!(max_diff(std::slice::from_ref(a), std::slice::from_ref(b)) < 1e-4);
+            }
+            // The second plan's prompt differs: so do its logits (M was rewritten).
+            assert!(max_diff(&host[..1], &host[5..6]) > 1e-3);
+        }
     }
 
     #[test]

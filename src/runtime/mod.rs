@@ -147,6 +147,9 @@ pub struct RuntimeOptions {
     pub device: Backend,
     /// The GPU path's weight and activation type (f16, bf16 or f32).
     pub device_dtype: candle_core::DType,
+    /// On CUDA, decoding passes replayed as captured graphs
+    /// (`DeviceState::set_graphs`; docs/device.md, "Graphs"): the same plans, fewer launches.
+    pub device_graphs: bool,
 }
 
 impl RuntimeOptions {
@@ -178,6 +181,7 @@ impl Default for RuntimeOptions {
             pending: 64,
             device: Backend::Cpu,
             device_dtype: candle_core::DType::F16,
+            device_graphs: true,
         }
     }
 }
@@ -493,6 +497,7 @@ impl Runtime {
                     DeviceModel::load(&gguf, memory, &b.device()?, opts.device_dtype, context)?;
                 let mut state = model.state(branches, context, opts.max_task_tokens)?;
                 state.set_without_book(opts.without_book);
+                state.set_graphs(opts.device_graphs && model.device().is_cuda());
                 let prefixes = domains
                     .iter()
                     .map(|d| model.prefix(d.prefix.tokens(), branches))
