@@ -548,8 +548,9 @@ pub struct DeviceState {
     graphs: bool,
     /// 0..capacity (1 × capacity, u32): the positions the device-built mask compares.
     columns: Tensor,
-    /// The fixed-shape decoding passes met so far, by (rows, logits rows).
-    passes: HashMap<(usize, usize), Replay>,
+    /// The fixed-shape decoding passes met so far, by (rows, logits rows, reads memory,
+    /// adapts): what fixes the kernels a pass launches.
+    passes: HashMap<(usize, usize, bool, bool), Replay>,
 }
 
 /// Where a forward pass's rows sit in the sequences.
@@ -918,7 +919,7 @@ impl DeviceState {
         for (i, p) in rows[t..2 * t].iter_mut().enumerate() {
             *p = (self.len + i) as u32;
         }
-        let key = (t, tail);
+        let key = (t, tail, reads, adapts);
         let mut r = match self.passes.remove(&key) {
             Some(r) => r,
             None => Replay::new(dev, t, self.batch * tail, model.cfg.vocab)?,
