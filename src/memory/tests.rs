@@ -20,6 +20,16 @@ pub(crate) const VOCAB: usize = 64;
 const D: usize = 32;
 const LAYERS: usize = 3;
 
+/// [`tiny_gguf`] written to a temporary folder and opened; the folder lives as long as the
+/// returned guard.
+pub(crate) fn tiny_file(seed: u64) -> (tempfile::TempDir, GgufFile) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("tiny.gguf");
+    tiny_gguf(&path, seed);
+    let g = GgufFile::open(&path).unwrap();
+    (dir, g)
+}
+
 /// Writes a tiny llama GGUF (Q8_0 matrices) to `path`; returns its weights dequantized.
 pub(crate) fn tiny_gguf(path: &std::path::Path, seed: u64) -> HashMap<String, Tensor> {
     let (ffn, heads, kv_heads) = (64, 4, 2);
@@ -149,10 +159,7 @@ fn example() -> (Vec<u32>, usize) {
 
 #[test]
 fn identity_at_initialization() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("tiny.gguf");
-    tiny_gguf(&path, 3);
-    let g = GgufFile::open(&path).unwrap();
+    let (_dir, g) = tiny_file(3);
     let model = Model::load(&g, 1).unwrap();
     let cfg = tiny_cfg();
     cfg.check(model.config().layers).unwrap();
@@ -258,10 +265,7 @@ fn two_branch_logits(
 
 #[test]
 fn each_sequence_reads_its_own_procedure_over_one_working_memory() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("tiny.gguf");
-    tiny_gguf(&path, 6);
-    let g = GgufFile::open(&path).unwrap();
+    let (_dir, g) = tiny_file(6);
     let model = Model::load(&g, 1).unwrap();
     let cfg = tiny_cfg();
     let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 31)).unwrap();
@@ -483,10 +487,7 @@ fn the_graph_extracts_what_the_backbone_extracts() {
 
 #[test]
 fn the_adapter_is_the_identity_at_initialization() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("tiny.gguf");
-    tiny_gguf(&path, 3);
-    let g = GgufFile::open(&path).unwrap();
+    let (_dir, g) = tiny_file(3);
     let model = Model::load(&g, 1).unwrap();
     let cfg = tiny_adapter_cfg();
     cfg.check(model.config().layers).unwrap();

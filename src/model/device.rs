@@ -956,8 +956,8 @@ impl DeviceState {
         Ok(())
     }
 
-    /// Runs the pass of `r`: eagerly off CUDA.
-    #[cfg(not(feature = "cuda"))]
+    /// Runs the pass of `r`: on CUDA through its graph ([`DeviceState::run_graph`]),
+    /// elsewhere eagerly.
     fn run(
         &mut self,
         model: &DeviceModel,
@@ -965,6 +965,10 @@ impl DeviceState {
         reads: bool,
         adapts: bool,
     ) -> Result<(), DeviceError> {
+        #[cfg(feature = "cuda")]
+        if let Device::Cuda(cd) = &model.device {
+            return self.run_graph(cd, model, r, reads, adapts);
+        }
         self.pass(model, r, reads, adapts)
     }
 
@@ -972,17 +976,15 @@ impl DeviceState {
     /// captured, then replayed. A pass that cannot be captured runs eagerly, and this
     /// state stops trying (with a warning): the plan is the same, only slower.
     #[cfg(feature = "cuda")]
-    fn run(
+    fn run_graph(
         &mut self,
+        cd: &candle_core::CudaDevice,
         model: &DeviceModel,
         r: &mut Replay,
         reads: bool,
         adapts: bool,
     ) -> Result<(), DeviceError> {
         use candle_core::cuda::cudarc::driver::sys;
-        let Device::Cuda(cd) = &model.device else {
-            return self.pass(model, r, reads, adapts);
-        };
         let graph_err = |e: &dyn std::fmt::Display| DeviceError::Graph(e.to_string());
         if let Stage::Captured(g) = &r.stage {
             return g.0.launch().map_err(|e| graph_err(&e));
@@ -1190,7 +1192,9 @@ impl DeviceState {
 mod tests {
     use super::*;
     use crate::memory::graph::{self, FrozenTop, MemoryVars, Vq};
-    use crate::memory::tests::{VOCAB, live_weights, tiny_adapter_cfg, tiny_cfg, tiny_gguf};
+    use crate::memory::tests::{
+        VOCAB, live_weights, tiny_adapter_cfg, tiny_cfg, tiny_file, tiny_gguf,
+    };
     use crate::memory::{AdapterHook, MemoryHook, MemoryWeights};
     use crate::model::generate::prefill;
     use crate::model::kv_cache::KvCache;
@@ -1303,10 +1307,7 @@ mod tests {
 
     #[test]
     fn the_adapter_on_the_device_matches_the_cpu_hook() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("tiny.gguf");
-        tiny_gguf(&path, 5);
-        let g = GgufFile::open(&path).unwrap();
+        let (_dir, g) = tiny_file(5);
         let model = Model::load(&g, 1).unwrap();
         let cfg = tiny_adapter_cfg();
         let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 21)).unwrap();
@@ -1333,10 +1334,7 @@ mod tests {
 
     #[test]
     fn branches_share_the_prompt_and_differ_only_in_r() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("tiny.gguf");
-        tiny_gguf(&path, 7);
-        let g = GgufFile::open(&path).unwrap();
+        let (_dir, g) = tiny_file(7);
         let cfg = tiny_cfg();
         let w = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 3)).unwrap();
         let dev = DeviceModel::load(&g, Some(&w), &Device::Cpu, DType::F32, 64).unwrap();
@@ -1393,10 +1391,7 @@ mod tests {
 
     #[test]
     fn fixed_shape_passes_equal_host_positioned_ones() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("tiny.gguf");
-        tiny_gguf(&path, 9);
-        let g = GgufFile::open(&path).unwrap();
+        let (_dir, g) = tiny_file(9);
         let cfg = tiny_cfg();
         let memory = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 4)).unwrap();
         let acfg = tiny_adapter_cfg();
@@ -1416,10 +1411,7 @@ mod tests {
 
     #[test]
     fn a_shared_prefix_equals_recomputing_it_and_bad_use_is_an_error() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("tiny.gguf");
-        tiny_gguf(&path, 9);
-        let g = GgufFile::open(&path).unwrap();
+        let (_dir, g) = tiny_file(9);
         let dev = DeviceModel::load(&g, None, &Device::Cpu, DType::F32, 64).unwrap();
         let (tokens, _) = example();
         let mut whole = dev.state(1, 32, 1).unwrap();
