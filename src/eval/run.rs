@@ -125,6 +125,16 @@ impl AgentSpec {
                 max_draft,
             } => {
                 let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
+                if !bundle.join("manifest.toml").is_file() {
+                    // A bundle is trained, not shipped whole (the adapters' weights live on
+                    // the machine that trained them until brought back).
+                    return Err(EvalError::Agent(format!(
+                        "{}: no trained bundle there; train it first: nesypr train --config {} \
+                         (docs/memory.md)",
+                        bundle.display(),
+                        bundle.with_extension("toml").display()
+                    )));
+                }
                 let adapter = crate::bundle::Manifest::read(bundle)
                     .map_err(|e| bad(&e))?
                     .memory
@@ -979,6 +989,20 @@ mod tests {
         .unwrap();
         let e = on_memory.build(Loop::Open).err().unwrap().to_string();
         assert!(e.contains("needs an adapter bundle"), "{e}");
+        // A bundle not trained yet says how to train it.
+        let untrained = AgentSpec::parse(
+            &AgentArgs {
+                bundle: Some("models/no-such-adapter".into()),
+                ..args("memoryless")
+            },
+            "minecraft",
+        )
+        .unwrap();
+        let e = untrained.build(Loop::Open).err().unwrap().to_string();
+        assert!(
+            e.contains("nesypr train --config models/no-such-adapter.toml"),
+            "{e}"
+        );
         let full = AgentSpec::parse(&args("full"), "minecraft").unwrap();
         assert_eq!(full.label(), "full");
     }
