@@ -544,4 +544,39 @@ mod persisted {
         std::fs::write(&other, b"short").unwrap();
         assert!(matches!(open(&other), Err(BankError::NotABankFile { .. })));
     }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        /// Bytes overwritten anywhere in a bank file, and perhaps its end cut off: opening
+        /// it gives banks or an error, never a panic; banks that open hold no event that was
+        /// not committed, and take new feedback.
+        #[test]
+        fn any_damage_opens_or_is_refused(
+            n in 0u64..6,
+            damage in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8),
+            cut in proptest::option::of(any::<prop::sample::Index>()),
+        ) {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("banks");
+            let mut banks = open(&path).unwrap();
+            for (p, r) in &events(n) {
+                banks.insert(*p, r).unwrap();
+            }
+            drop(banks);
+            let mut bytes = std::fs::read(&path).unwrap();
+            for (at, b) in &damage {
+                let i = at.index(bytes.len());
+                bytes[i] = *b;
+            }
+            if let Some(c) = cut {
+                bytes.truncate(c.index(bytes.len()));
+            }
+            std::fs::write(&path, &bytes).unwrap();
+            if let Ok(mut banks) = open(&path) {
+                prop_assert!(banks.seq() <= n, "seq {} after {n} events", banks.seq());
+                let (p, r) = &events(1)[0];
+                let _ = banks.insert(*p, r);
+            }
+        }
+    }
 }
