@@ -978,27 +978,23 @@ mod tests {
         };
         assert_eq!(bundle, Path::new("models/minecraft-adapter"));
         assert_eq!(ablation, "without-cp");
-        // A memory bundle under `memoryless` is refused before the model loads.
-        let on_memory = AgentSpec::parse(
-            &AgentArgs {
-                bundle: Some("models/minecraft".into()),
-                ..args("memoryless")
-            },
-            "minecraft",
-        )
-        .unwrap();
-        let e = on_memory.build(Loop::Open).err().unwrap().to_string();
+        // `memoryless` on another bundle: refused before the model loads.
+        let refusal = |bundle: &str| {
+            let spec = AgentSpec::parse(
+                &AgentArgs {
+                    bundle: Some(bundle.into()),
+                    ..args("memoryless")
+                },
+                "minecraft",
+            )
+            .unwrap();
+            spec.build(Loop::Open).err().unwrap().to_string()
+        };
+        // A memory bundle is not the baseline's.
+        let e = refusal("models/minecraft");
         assert!(e.contains("needs an adapter bundle"), "{e}");
         // A bundle not trained yet says how to train it.
-        let untrained = AgentSpec::parse(
-            &AgentArgs {
-                bundle: Some("models/no-such-adapter".into()),
-                ..args("memoryless")
-            },
-            "minecraft",
-        )
-        .unwrap();
-        let e = untrained.build(Loop::Open).err().unwrap().to_string();
+        let e = refusal("models/no-such-adapter");
         assert!(
             e.contains("nesypr train --config models/no-such-adapter.toml"),
             "{e}"
