@@ -28,6 +28,12 @@ pub enum BundleError {
     },
     #[error("{path}: not a valid manifest: {msg}")]
     Manifest { path: PathBuf, msg: String },
+    /// A bundle is trained, not shipped whole: a folder without a manifest says how to make it.
+    #[error(
+        "{dir}: no trained bundle there; train it first: nesypr train --config {config} \
+         (docs/memory.md)"
+    )]
+    Untrained { dir: PathBuf, config: PathBuf },
     #[error(
         "{bundle}: the base model {gguf} has sha256 {found}, but the bundle was trained on \
          {expected}; use the GGUF it names (tools/setup fetches the default one)"
@@ -172,7 +178,13 @@ pub fn base_path(file: &str) -> PathBuf {
 impl Manifest {
     pub fn read(dir: &Path) -> Result<Self, BundleError> {
         let path = dir.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => BundleError::Untrained {
+                dir: dir.to_path_buf(),
+                config: dir.with_extension("toml"),
+            },
+            _ => io(&path)(e),
+        })?;
         let m: Manifest = toml::from_str(&text).map_err(|e| BundleError::Manifest {
             path: path.clone(),
             msg: e.to_string(),

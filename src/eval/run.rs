@@ -125,16 +125,6 @@ impl AgentSpec {
                 max_draft,
             } => {
                 let bad = |e: &dyn std::fmt::Display| EvalError::Agent(e.to_string());
-                if !bundle.join("manifest.toml").is_file() {
-                    // A bundle is trained, not shipped whole (the adapters' weights live on
-                    // the machine that trained them until brought back).
-                    return Err(EvalError::Agent(format!(
-                        "{}: no trained bundle there; train it first: nesypr train --config {} \
-                         (docs/memory.md)",
-                        bundle.display(),
-                        bundle.with_extension("toml").display()
-                    )));
-                }
                 let adapter = crate::bundle::Manifest::read(bundle)
                     .map_err(|e| bad(&e))?
                     .memory

@@ -447,7 +447,7 @@ impl DeviceModel {
             v,
             prefix: None,
             memory,
-            logits: Vec::with_capacity(batch * c.vocab),
+            logits: Vec::new(),
             mask: Vec::new(),
             graphs: self.device.is_cuda(),
             columns: Tensor::arange(0, capacity as u32, &self.device)?.unsqueeze(0)?,
@@ -540,6 +540,7 @@ pub struct DeviceState {
     /// The prefix whose keys and values occupy the first positions.
     prefix: Option<Arc<DevicePrefix>>,
     memory: Option<MemState>,
+    /// The last pass's logits (B · tail × vocab), as read back from the device.
     logits: Vec<f32>,
     /// The causal mask of a multi-row forward, rebuilt in place.
     mask: Vec<f32>,
@@ -786,7 +787,7 @@ impl DeviceState {
 
     /// Decoding passes of up to [`GRAPH_MAX_ROWS`] plan rows with their positions on the
     /// device, so that their shapes do not change along the plan; on CUDA each is then
-    /// captured once as a graph and replayed (one launch in place of some 800 kernel
+    /// captured once as a graph and replayed (one launch in place of some 750 kernel
     /// launches; docs/device.md, "Graphs"), elsewhere it runs eagerly (how the tests check
     /// it without a GPU). On by default on CUDA devices.
     pub fn set_graphs(&mut self, on: bool) {
@@ -877,13 +878,10 @@ impl DeviceState {
         } else {
             let ids = Tensor::from_slice(tokens, t, &model.device)?;
             let x = self.blocks(model, &ids, &Positions::Host { pos }, reads, adapts)?;
-            self.logits.clear();
             if tail > 0 {
-                let l = model
-                    .head(&x, b, t, tail)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?;
-                self.logits.extend_from_slice(&l);
+                self.read_logits(&model.head(&x, b, t, tail)?)?;
+            } else {
+                self.logits.clear();
             }
         }
         if let Some(ms) = &mut self.memory
@@ -929,10 +927,14 @@ impl DeviceState {
             .slice_set(&Tensor::from_slice(&rows[..2 * t], 2 * t, dev)?, 0, 0)
             .map_err(DeviceError::from)
             .and_then(|()| self.run(model, &mut r, reads, adapts))
-            .and_then(|()| Ok(r.out.flatten_all()?.to_vec1::<f32>()?));
+            .and_then(|()| self.read_logits(&r.out));
         self.passes.insert(key, r);
-        self.logits.clear();
-        self.logits.extend_from_slice(&ran?);
+        ran
+    }
+
+    /// The logits of a pass, brought to the host (candle's copy is the vector kept).
+    fn read_logits(&mut self, logits: &Tensor) -> Result<(), DeviceError> {
+        self.logits = logits.flatten_all()?.to_vec1::<f32>()?;
         Ok(())
     }
 
