@@ -915,7 +915,10 @@ fn sigmoid(x: &Tensor) -> Result<Tensor, MemoryError> {
     Ok((x.neg()?.exp()? + 1.0)?.recip()?)
 }
 
-fn softmax_last(x: &Tensor) -> Result<Tensor, MemoryError> {
+/// Softmax over the last dimension from block-wide reductions (max, exp, sum): it has a
+/// gradient, and on CUDA it stays parallel along a long row (the device path's decoding
+/// passes, `model::device`), where candle's fused kernel walks each row with one warp.
+pub(crate) fn softmax_last(x: &Tensor) -> Result<Tensor, MemoryError> {
     let max = x.max_keepdim(D::Minus1)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
     Ok(e.broadcast_div(&e.sum_keepdim(D::Minus1)?)?)

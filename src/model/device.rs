@@ -22,7 +22,7 @@ use super::gguf::GgufFile;
 use super::llama::{Config, Loader, ModelError, RopeStyle};
 use super::quant;
 use crate::memory::graph::{
-    AdapterParams, MemLayer, read_adapter, read_keys, read_memory, write_memory,
+    AdapterParams, MemLayer, read_adapter, read_keys, read_memory, softmax_last, write_memory,
 };
 use crate::memory::{MemoryConfig, MemoryError, MemoryWeights};
 
@@ -53,6 +53,13 @@ pub enum DeviceError {
 /// replayed graph: the chosen token and its drafts (`runtime::GPU_MAX_DRAFT` = 6), with
 /// room for a token the constraint forces.
 pub const GRAPH_MAX_ROWS: usize = 8;
+
+/// Attention rows (sequences × heads × rows of a pass) up to which the softmax runs as
+/// block-wide reductions ([`softmax_last`]) rather than candle's fused kernel, which gives
+/// each row one warp that walks it three times: right for a prompt's thousands of rows,
+/// but a decoding pass has 9-144 rows as long as the cache, and the walk then cost about
+/// 0.2 ms a block at 4k positions (docs/device.md, "Graphs").
+const WIDE_SOFTMAX_ROWS: usize = 256;
 
 /// Where a model runs: our own CPU kernels, or the candle forward on CUDA device N.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -312,6 +319,7 @@ impl DeviceModel {
         let vector = |name: &str, len: usize| -> Result<Tensor, DeviceError> {
             to_device(l.vector(name, len)?, &[len], device, dtype)
         };
+        let scale = 1.0 / (cfg.head_dim as f64).sqrt();
         let mut blocks = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let n = |s: &str| format!("blk.{i}.{s}");
@@ -325,9 +333,27 @@ impl DeviceModel {
             };
             let (q, k, v) = (n("attn_q.weight"), n("attn_k.weight"), n("attn_v.weight"));
             let (g, u) = (n("ffn_gate.weight"), n("ffn_up.weight"));
+            // Attention's 1/√head_dim folded into the query rows (exact for SmolLM2's 64:
+            // a power of two), one kernel a block less per pass.
+            let wqkv = stack(&[(&q, qd), (&k, kvd), (&v, kvd)], d)?;
+            let wqkv = Tensor::cat(
+                &[
+                    (wqkv.narrow(0, 0, qd)? * scale)?,
+                    wqkv.narrow(0, qd, 2 * kvd)?,
+                ],
+                0,
+            )?;
+            let bqkv = bqkv
+                .map(|b| -> Result<Tensor, DeviceError> {
+                    Ok(Tensor::cat(
+                        &[(b.narrow(0, 0, qd)? * scale)?, b.narrow(0, qd, 2 * kvd)?],
+                        0,
+                    )?)
+                })
+                .transpose()?;
             blocks.push(Block {
                 attn_norm: vector(&n("attn_norm.weight"), d)?,
-                wqkv: stack(&[(&q, qd), (&k, kvd), (&v, kvd)], d)?,
+                wqkv,
                 bqkv,
                 wo: stack(&[(&n("attn_output.weight"), d)], qd)?,
                 ffn_norm: vector(&n("ffn_norm.weight"), d)?,
@@ -1094,8 +1120,8 @@ impl DeviceState {
             RopeStyle::Interleaved => rope_i,
             RopeStyle::Halves => rope,
         };
-        let scale = 1.0 / (hd as f64).sqrt();
         let (qd, kvd) = (c.q_dim(), c.kv_dim());
+        let wide_softmax = b * heads * t <= WIDE_SOFTMAX_ROWS;
         for (li, blk) in model.blocks.iter().enumerate() {
             let h = rms_norm(&x, &blk.attn_norm, c.rms_eps)?;
             let mut qkv = h.matmul(&blk.wqkv.t()?)?; // bt × (qd + 2 kvd)
@@ -1126,11 +1152,15 @@ impl DeviceState {
             let values = self.v[li].narrow(2, 0, n)?;
             // The heads of a KV group as rows of one product: b × KV × (group·t) × hd.
             let q = q.reshape((b, kvh, group * t, hd))?;
-            let mut att = (q.matmul(&keys.t()?)? * scale)?;
+            let mut att = q.matmul(&keys.t()?)?; // scaled through the query rows
             if let Some(m) = &mask {
                 att = att.broadcast_add(m)?;
             }
-            let att = softmax_last_dim(&att)?;
+            let att = if wide_softmax {
+                softmax_last(&att)?
+            } else {
+                softmax_last_dim(&att)?
+            };
             let o = att
                 .matmul(&values)?
                 .reshape((b, heads, t, hd))?
