@@ -61,6 +61,12 @@ pub const GRAPH_MAX_ROWS: usize = 8;
 /// 0.2 ms a block at 4k positions (docs/device.md, "Graphs").
 const WIDE_SOFTMAX_ROWS: usize = 256;
 
+/// Positions per chunk of a fixed-shape pass's attention: the weighted sum of values runs as
+/// one product per chunk, summed after, because a single product over the whole cache
+/// (a few rows, thousands of positions deep) leaves cuBLAS a handful of thread blocks that
+/// walk the positions one after another. The cache is allocated in whole chunks.
+const ATTN_CHUNK: usize = 256;
+
 /// Where a model runs: our own CPU kernels, or the candle forward on CUDA device N.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
@@ -426,9 +432,10 @@ impl DeviceModel {
             )));
         }
         let c = &self.cfg;
+        let slots = capacity.next_multiple_of(ATTN_CHUNK);
         let kv = || {
             Tensor::zeros(
-                (batch, c.kv_heads, capacity, c.head_dim),
+                (batch, c.kv_heads, slots, c.head_dim),
                 self.dtype,
                 &self.device,
             )
@@ -476,7 +483,7 @@ impl DeviceModel {
             logits: Vec::new(),
             mask: Vec::new(),
             graphs: self.device.is_cuda(),
-            columns: Tensor::arange(0, capacity as u32, &self.device)?.unsqueeze(0)?,
+            columns: Tensor::arange(0, slots as u32, &self.device)?.unsqueeze(0)?,
             passes: HashMap::new(),
         })
     }
@@ -560,7 +567,7 @@ pub struct DeviceState {
     /// Position of the plan marker of the prompt read last (`usize::MAX` before one):
     /// an adapter changes the rows from there on.
     plan_start: usize,
-    /// Per block: B × KV × capacity × hd.
+    /// Per block: B × KV × (capacity rounded up to whole [`ATTN_CHUNK`]s) × hd.
     k: Vec<Tensor>,
     v: Vec<Tensor>,
     /// The prefix whose keys and values occupy the first positions.
@@ -573,7 +580,7 @@ pub struct DeviceState {
     /// Whether decoding passes run with their positions on the device
     /// ([`DeviceState::set_graphs`]).
     graphs: bool,
-    /// 0..capacity (1 × capacity, u32): the positions the device-built mask compares.
+    /// The cache's positions (1 × its length, u32): what the device-built mask compares.
     columns: Tensor,
     /// The fixed-shape decoding passes met so far, by (rows, logits rows, reads memory,
     /// adapts): what fixes the kernels a pass launches.
@@ -1113,7 +1120,8 @@ impl DeviceState {
                     .contiguous()?;
                 let cos = model.cos.index_select(pos, 0)?;
                 let sin = model.sin.index_select(pos, 0)?;
-                (cos, sin, self.capacity, Some(mask), KvWrite::Slots(slots))
+                let n = self.columns.dims()[1];
+                (cos, sin, n, Some(mask), KvWrite::Slots(slots))
             }
         };
         let rope_fn = match c.rope_style {
@@ -1161,8 +1169,28 @@ impl DeviceState {
             } else {
                 softmax_last_dim(&att)?
             };
-            let o = att
-                .matmul(&values)?
+            let o = match &write {
+                KvWrite::At(_) => att.matmul(&values)?,
+                // Whole cache: one product per chunk of positions, then their sum.
+                KvWrite::Slots(_) => {
+                    let (r, chunks) = (group * t, n / ATTN_CHUNK);
+                    // (b·KV) × chunks × r × ATTN_CHUNK (candle's products take two batch
+                    // dimensions at most); with one row or one chunk that is the rows' own
+                    // order, and a transpose would leave a size-1 dimension with a stride
+                    // the product refuses.
+                    let g = b * kvh;
+                    let att = if r == 1 || chunks == 1 {
+                        att.reshape((g, chunks, r, ATTN_CHUNK))?
+                    } else {
+                        att.reshape((g, r, chunks, ATTN_CHUNK))?
+                            .transpose(1, 2)?
+                            .contiguous()?
+                    };
+                    att.matmul(&values.reshape((g, chunks, ATTN_CHUNK, hd))?)?
+                        .sum(1)?
+                }
+            };
+            let o = o
                 .reshape((b, heads, t, hd))?
                 .transpose(1, 2)?
                 .contiguous()?
@@ -1396,14 +1424,22 @@ mod tests {
     }
 
     /// Two plans of decoding passes (one row, drafts of three with all logits, two
-    /// rejected, forced pairs with the last logits), with graphs' fixed-shape passes or not.
+    /// rejected, forced pairs with the last logits), with graphs' fixed-shape passes or not,
+    /// after a prefix that puts the prompt across the cache's first two attention chunks.
     fn passes(model: &DeviceModel, graphs: bool) -> Vec<Vec<f32>> {
         let (tokens, start) = example();
-        let mut st = model.state(2, tokens.len() + 8, 32).unwrap();
+        let filler: Vec<u32> = tokens
+            .iter()
+            .copied()
+            .cycle()
+            .take(ATTN_CHUNK - 4)
+            .collect();
+        let prefix = model.prefix(&filler, 2).unwrap();
+        let mut st = model.state(2, filler.len() + tokens.len() + 8, 32).unwrap();
         st.set_graphs(graphs);
         let mut out = Vec::new();
         for shift in [0, 3] {
-            st.reset(None).unwrap();
+            st.reset(Some(&prefix)).unwrap();
             st.prompt(model, &tokens[shift..=start]).unwrap();
             st.start(model, tokens[start]).unwrap();
             out.push(st.logits().to_vec());
@@ -1429,7 +1465,7 @@ mod tests {
         let acfg = tiny_adapter_cfg();
         let adapter = MemoryWeights::from_tensors(acfg.clone(), &live_weights(&acfg, 5)).unwrap();
         for w in [None, Some(&memory), Some(&adapter)] {
-            let dev = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, 64).unwrap();
+            let dev = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, 2 * ATTN_CHUNK).unwrap();
             let (host, fixed) = (passes(&dev, false), passes(&dev, true));
             assert_eq!(host.len(), fixed.len());
             for (a, b) in host.iter().zip(&fixed) {
