@@ -1,7 +1,9 @@
 //! The memory-less baseline (an adapter bundle) in the runtime and `nesypr score`, on the
 //! real SmolLM2 GGUF and PDDLGym minecraft: at initialization it plans exactly as the base
 //! model does (the adapter adds zero), contrastive planning, bank files and feedback are
-//! refused with a clear error, and `nesypr score --bundle` scores it and records the figures.
+//! refused with a clear error, and `nesypr score --bundle` scores it and records the figures;
+//! the committed trained adapter (models/minecraft-adapter) solves a problem the base model
+//! does not.
 
 use std::path::Path;
 use std::process::Command;
@@ -10,7 +12,7 @@ use nesypr::bundle::{self, Manifest};
 use nesypr::decode::Ablation;
 use nesypr::memory::weights::init;
 use nesypr::memory::{MemoryConfig, MemoryWeights};
-use nesypr::pddl::{Domain, Problem};
+use nesypr::pddl::{Domain, GroundTask, Problem, parse_plan};
 use nesypr::runtime::{Runtime, RuntimeError, RuntimeOptions};
 
 /// An adapter bundle at initialization in `dir`, from the committed minecraft bundle's base
@@ -140,4 +142,33 @@ fn nesypr_eval_runs_the_memoryless_configuration() {
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--config memoryless only"), "{err}");
+}
+
+/// The committed adapter, trained on the GPU (session 12), on our CPU kernels: it plans
+/// test_problem9 (move to the grass, pick it, equip it) where the base model without a
+/// memory module fails, so the weights in the repository are the trained ones.
+#[test]
+fn the_committed_adapter_solves_a_problem_the_base_model_does_not() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let a = nesypr::assets::dir();
+    let d = Domain::from_file(&a.join("pddlgym/minecraft.pddl")).unwrap();
+    let p = Problem::from_file(&a.join("pddlgym/minecraft_test/test_problem9.pddl"), &d).unwrap();
+    let task = GroundTask::new(&d, &p).unwrap();
+    let solves = |bundle: &str, without_memory: bool| {
+        let opts = RuntimeOptions {
+            without_memory,
+            max_plan_tokens: 48,
+            ..greedy()
+        };
+        let mut rt = Runtime::open(&root.join(bundle), opts).expect(bundle);
+        let plan = rt.plan(1, &d, &p).expect("plan");
+        // Lines that are no plan (the base model writes code) solve nothing.
+        let solved =
+            parse_plan(&plan.text, bundle).is_ok_and(|s| task.validate(&s, bundle).valid());
+        (solved, plan.text)
+    };
+    let (adapter, text) = solves("models/minecraft-adapter", false);
+    assert!(adapter, "the adapter's plan:\n{text}");
+    let (base, text) = solves("models/minecraft", true);
+    assert!(!base, "the base model's plan:\n{text}");
 }
