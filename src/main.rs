@@ -232,9 +232,10 @@ enum Command {
         /// Decoding constraint: none, grammar or applicable.
         #[arg(long, default_value = "none")]
         constrain: String,
-        /// full, plus-only, minus-only, without-cp, follow-plus or follow-minus.
-        #[arg(long, default_value = "full")]
-        ablation: String,
+        /// full, plus-only, minus-only, without-cp, follow-plus or follow-minus. Default:
+        /// full; without-cp for an adapter bundle (the memory-less baseline plans greedily).
+        #[arg(long)]
+        ablation: Option<String>,
         /// "w/o the procedure-book": the plan reads M in place of R (with without-cp).
         #[arg(long)]
         without_book: bool,
@@ -501,10 +502,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
         } => {
             let d = pddl::Domain::from_file(&domain)?;
             let p = pddl::Problem::from_file(&problem, &d)?;
+            let ablation = match ablation {
+                Some(a) => a.parse()?,
+                None if nesypr::bundle::Manifest::read(&bundle)?.memory.is_adapter() => {
+                    nesypr::decode::Ablation::WithoutCp
+                }
+                None => nesypr::decode::Ablation::Full,
+            };
             let opts = runtime::RuntimeOptions {
                 banks,
                 constrain: constrain.parse()?,
-                ablation: ablation.parse()?,
+                ablation,
                 without_book,
                 threads,
                 max_plan_tokens: max_tokens,

@@ -169,6 +169,21 @@ fn the_committed_adapter_solves_a_problem_the_base_model_does_not() {
     };
     let (adapter, text) = solves("models/minecraft-adapter", false);
     assert!(adapter, "the adapter's plan:\n{text}");
+    // `nesypr plan` plans an adapter bundle greedily without being told to.
+    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(["plan", "--max-tokens", "48", "--bundle"])
+        .arg(root.join("models/minecraft-adapter"))
+        .arg(a.join("pddlgym/minecraft.pddl"))
+        .arg(a.join("pddlgym/minecraft_test/test_problem9.pddl"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("; plan valid"), "{stdout}");
     let (base, text) = solves("models/minecraft", true);
     assert!(!base, "the base model's plan:\n{text}");
 }
