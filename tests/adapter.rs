@@ -5,6 +5,7 @@
 //! the committed trained adapter (models/minecraft-adapter) solves a problem the base model
 //! does not.
 
+use std::ffi::OsStr;
 use std::path::Path;
 use std::process::Command;
 
@@ -29,6 +30,21 @@ fn adapter_bundle(dir: &Path) {
         std::fs::read_to_string(root.join("models/minecraft-adapter.toml")).unwrap();
     let w = MemoryWeights::from_tensors(cfg.clone(), &init(&cfg, 0)).unwrap();
     bundle::save(dir, m, &w).unwrap();
+}
+
+/// `nesypr ARGS`, which must succeed: its standard output.
+fn nesypr_ok<'a>(args: impl IntoIterator<Item = &'a OsStr>) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
 }
 
 fn greedy() -> RuntimeOptions {
@@ -93,18 +109,16 @@ fn nesypr_score_scores_an_adapter_bundle() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("minecraft-adapter");
     adapter_bundle(&dir);
-    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
-        .args(["score", "--limit", "1", "--max-tokens", "16", "--record"])
-        .arg("--bundle")
-        .arg(&dir)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let args = [
+        "score",
+        "--limit",
+        "1",
+        "--max-tokens",
+        "16",
+        "--record",
+        "--bundle",
+    ];
+    let stdout = nesypr_ok(args.iter().map(OsStr::new).chain([dir.as_os_str()]));
     assert!(stdout.contains("minecraft_test"), "{stdout}");
     let m = Manifest::read(&dir).unwrap();
     assert!(m.memory.is_adapter());
@@ -170,19 +184,13 @@ fn the_committed_adapter_solves_a_problem_the_base_model_does_not() {
     let (adapter, text) = solves("models/minecraft-adapter", false);
     assert!(adapter, "the adapter's plan:\n{text}");
     // `nesypr plan` plans an adapter bundle greedily without being told to.
-    let out = Command::new(env!("CARGO_BIN_EXE_nesypr"))
-        .args(["plan", "--max-tokens", "48", "--bundle"])
-        .arg(root.join("models/minecraft-adapter"))
-        .arg(a.join("pddlgym/minecraft.pddl"))
-        .arg(a.join("pddlgym/minecraft_test/test_problem9.pddl"))
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let paths = [
+        root.join("models/minecraft-adapter"),
+        a.join("pddlgym/minecraft.pddl"),
+        a.join("pddlgym/minecraft_test/test_problem9.pddl"),
+    ];
+    let args = ["plan", "--max-tokens", "48", "--bundle"].map(OsStr::new);
+    let stdout = nesypr_ok(args.into_iter().chain(paths.iter().map(|p| p.as_os_str())));
     assert!(stdout.contains("; plan valid"), "{stdout}");
     let (base, text) = solves("models/minecraft", true);
     assert!(!base, "the base model's plan:\n{text}");

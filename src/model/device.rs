@@ -325,7 +325,13 @@ impl DeviceModel {
         let vector = |name: &str, len: usize| -> Result<Tensor, DeviceError> {
             to_device(l.vector(name, len)?, &[len], device, dtype)
         };
+        // Attention's 1/√head_dim folded into the query rows of q/k/v (exact for SmolLM2's
+        // 64: a power of two), one kernel a block less per pass.
         let scale = 1.0 / (cfg.head_dim as f64).sqrt();
+        let scale_queries = |qkv: Tensor| -> Result<Tensor, DeviceError> {
+            let q = (qkv.narrow(0, 0, qd)? * scale)?;
+            Ok(Tensor::cat(&[q, qkv.narrow(0, qd, 2 * kvd)?], 0)?)
+        };
         let mut blocks = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let n = |s: &str| format!("blk.{i}.{s}");
@@ -339,28 +345,10 @@ impl DeviceModel {
             };
             let (q, k, v) = (n("attn_q.weight"), n("attn_k.weight"), n("attn_v.weight"));
             let (g, u) = (n("ffn_gate.weight"), n("ffn_up.weight"));
-            // Attention's 1/√head_dim folded into the query rows (exact for SmolLM2's 64:
-            // a power of two), one kernel a block less per pass.
-            let wqkv = stack(&[(&q, qd), (&k, kvd), (&v, kvd)], d)?;
-            let wqkv = Tensor::cat(
-                &[
-                    (wqkv.narrow(0, 0, qd)? * scale)?,
-                    wqkv.narrow(0, qd, 2 * kvd)?,
-                ],
-                0,
-            )?;
-            let bqkv = bqkv
-                .map(|b| -> Result<Tensor, DeviceError> {
-                    Ok(Tensor::cat(
-                        &[(b.narrow(0, 0, qd)? * scale)?, b.narrow(0, qd, 2 * kvd)?],
-                        0,
-                    )?)
-                })
-                .transpose()?;
             blocks.push(Block {
                 attn_norm: vector(&n("attn_norm.weight"), d)?,
-                wqkv,
-                bqkv,
+                wqkv: scale_queries(stack(&[(&q, qd), (&k, kvd), (&v, kvd)], d)?)?,
+                bqkv: bqkv.map(scale_queries).transpose()?,
                 wo: stack(&[(&n("attn_output.weight"), d)], qd)?,
                 ffn_norm: vector(&n("ffn_norm.weight"), d)?,
                 wgu: stack(&[(&g, cfg.ffn), (&u, cfg.ffn)], d)?,
