@@ -14,7 +14,7 @@
 //!
 //! Usage: cargo bench --bench device -- [--device cpu|cuda] [--dtype f16|bf16|f32]
 //!   [--rule greedy|contrastive|both] [--every K] [--limit N] [--suites a,b] [--threads N]
-//!   [--check] [--bundle DIR] [--max-task-tokens N] [--draft N] [--no-graphs] [--out FILE]
+//!   [--check] [--bundle DIR] [--max-task-tokens N] [--draft N] [--no-graphs] [--no-fused] [--out FILE]
 
 mod render;
 
@@ -133,6 +133,8 @@ struct Args {
     draft: Option<usize>,
     /// On CUDA, decoding passes replayed as graphs (`--no-graphs`: launched one by one).
     graphs: bool,
+    /// On CUDA, fixed-shape passes through the fused kernels (`--no-fused`: candle's ops).
+    fused: bool,
 }
 
 fn parse() -> Result<Option<Args>> {
@@ -150,6 +152,7 @@ fn parse() -> Result<Option<Args>> {
         max_task_tokens: RuntimeOptions::default().max_task_tokens,
         draft: None,
         graphs: true,
+        fused: true,
     };
     let mut it = std::env::args().skip(1);
     let mut render: Vec<PathBuf> = Vec::new();
@@ -183,6 +186,7 @@ fn parse() -> Result<Option<Args>> {
             "--max-task-tokens" => a.max_task_tokens = value()?.parse()?,
             "--draft" => a.draft = Some(value()?.parse()?),
             "--no-graphs" => a.graphs = false,
+            "--no-fused" => a.fused = false,
             "--render" => render.extend(it.by_ref().filter(|f| f != "--bench").map(PathBuf::from)),
             "--bench" => {}
             _ => bail!("unknown flag {flag} (see the doc comment of bench/device/main.rs)"),
@@ -291,6 +295,7 @@ fn runtime(a: &Args, device: Backend, ablation: Ablation) -> Result<Runtime> {
         device,
         device_dtype: a.dtype,
         device_graphs: a.graphs,
+        device_fused: a.fused,
         ..RuntimeOptions::default()
     };
     Ok(Runtime::open(&a.bundle, opts)?)
@@ -466,10 +471,12 @@ fn main() -> Result<()> {
                 ..RuntimeOptions::default()
             }
             .draft(),
-            match (a.backend, a.graphs) {
-                (Backend::Cpu, _) => "",
-                (_, true) => ", decoding passes as CUDA graphs",
-                (_, false) => ", no CUDA graphs",
+            match (a.backend, a.graphs, a.fused) {
+                (Backend::Cpu, ..) => "",
+                (_, true, true) => ", decoding passes as CUDA graphs of fused kernels",
+                (_, true, false) => ", decoding passes as CUDA graphs of candle's ops",
+                (_, false, true) => ", no CUDA graphs, fused kernels",
+                (_, false, false) => ", no CUDA graphs, candle's ops",
             },
             a.rules.iter().map(|&r| rule_name(r)).collect::<Vec<_>>(),
         ),

@@ -471,6 +471,7 @@ impl DeviceModel {
             logits: Vec::new(),
             mask: Vec::new(),
             graphs: self.device.is_cuda(),
+            fused: self.device.is_cuda(),
             columns: Tensor::arange(0, slots as u32, &self.device)?.unsqueeze(0)?,
             passes: HashMap::new(),
         })
@@ -568,6 +569,9 @@ pub struct DeviceState {
     /// Whether decoding passes run with their positions on the device
     /// ([`DeviceState::set_graphs`]).
     graphs: bool,
+    /// Whether a fixed-shape pass on CUDA runs through the fused kernels
+    /// ([`DeviceState::set_fused`]).
+    fused: bool,
     /// The cache's positions (1 × its length, u32): what the device-built mask compares.
     columns: Tensor,
     /// The fixed-shape decoding passes met so far, by (rows, logits rows, reads memory,
@@ -815,6 +819,45 @@ impl DeviceState {
         self.graphs = on;
     }
 
+    /// Fixed-shape passes on CUDA through the fused kernels (`fused.rs`: rotary + cache
+    /// store, masked softmax, chunk sum, residual + norm, SwiGLU) rather than candle's
+    /// composed ops: the same pass in about half the launches. On by default on CUDA; off
+    /// measures what they save (the bench's `--no-fused`). Elsewhere it changes nothing.
+    pub fn set_fused(&mut self, on: bool) {
+        self.fused = on;
+    }
+
+    /// Runs every decoding pass shape of up to `rows` rows (the chosen token and its
+    /// drafts) twice on a throw-away prompt of `prefix`, so that a daemon's first plan
+    /// does not pay the eager run and the capture of its passes (docs/device.md,
+    /// "Warm-up"). Nothing of it survives the next [`DeviceState::reset`]: its rows sit
+    /// after the prefix, which it does not touch. Without graphs it does nothing.
+    pub fn warm_up(
+        &mut self,
+        model: &DeviceModel,
+        prefix: &Arc<DevicePrefix>,
+        rows: usize,
+    ) -> Result<(), DeviceError> {
+        let Some(&token) = prefix.tokens.last() else {
+            return Ok(());
+        };
+        if !self.graphs || self.capacity < prefix.tokens.len() + 2 + rows {
+            return Ok(());
+        }
+        self.reset(Some(prefix))?;
+        self.prompt(model, &[token, token])?;
+        self.start(model, token)?;
+        let at = self.len;
+        let tokens = [token; GRAPH_MAX_ROWS];
+        for t in 1..=rows.min(GRAPH_MAX_ROWS) {
+            for _ in 0..2 {
+                self.forward_tail(model, &tokens[..t], t)?;
+                self.truncate(at);
+            }
+        }
+        self.reset(Some(prefix))
+    }
+
     /// "w/o the procedure-book": the reads use M in place of R.
     pub fn set_without_book(&mut self, on: bool) {
         if let Some(ms) = &mut self.memory {
@@ -972,6 +1015,12 @@ impl DeviceState {
         let at = Positions::Device {
             pos: r.inputs.narrow(0, t, t)?,
         };
+        #[cfg(feature = "cuda")]
+        let x = match (&at, self.fused && model.device.is_cuda()) {
+            (Positions::Device { pos }, true) => self.fused_blocks(model, &ids, pos, reads, adapts),
+            _ => self.blocks(model, &ids, &at, reads, adapts),
+        }?;
+        #[cfg(not(feature = "cuda"))]
         let x = self.blocks(model, &ids, &at, reads, adapts)?;
         let tail = r.out.dims()[0] / self.batch;
         r.out
@@ -1055,16 +1104,9 @@ impl DeviceState {
     ) -> Result<Tensor, DeviceError> {
         let c = &model.cfg;
         let (b, t) = (self.batch, ids.dims1()?);
-        let (d, hd, heads, kvh) = (c.hidden, c.head_dim, c.heads, c.kv_heads);
+        let (hd, heads, kvh) = (c.head_dim, c.heads, c.kv_heads);
         let group = heads / kvh;
-        let mut x = model.embed.index_select(ids, 0)?; // t × D
-        if b > 1 {
-            x = x
-                .unsqueeze(0)?
-                .broadcast_as((b, t, d))?
-                .contiguous()?
-                .reshape((b * t, d))?;
-        }
+        let mut x = self.embed(model, ids)?;
         // Rotary tables of the rows, the positions attention reads, the additive mask
         // (group·t × n) and where the rows' keys and values go.
         let (cos, sin, n, mask, write) = match at {
@@ -1188,10 +1230,89 @@ impl DeviceState {
             let gu = h.matmul(&blk.wgu.t()?)?;
             let a = (gu.narrow(1, 0, c.ffn)?.silu()? * gu.narrow(1, c.ffn, c.ffn)?)?;
             x = (x + a.matmul(&blk.wdown.t()?)?)?;
-            x = self.memory_layer(model, li, x, b, t, reads)?;
-            if let Some(ad) = model.adapter.as_ref().filter(|_| adapts) {
-                x = ad.apply(li, x, d, model.dtype)?;
-            }
+            x = self.after_block(model, li, x, t, reads, adapts)?;
+        }
+        Ok(x)
+    }
+
+    /// The rows `ids` (t of them) embedded for every sequence: B·t × D.
+    fn embed(&self, model: &DeviceModel, ids: &Tensor) -> Result<Tensor, DeviceError> {
+        let (b, t, d) = (self.batch, ids.dims1()?, model.cfg.hidden);
+        let x = model.embed.index_select(ids, 0)?; // t × D
+        if b == 1 {
+            return Ok(x);
+        }
+        Ok(x.unsqueeze(0)?
+            .broadcast_as((b, t, d))?
+            .contiguous()?
+            .reshape((b * t, d))?)
+    }
+
+    /// What follows block `li`: the memory layer, then the adapter (on the rows it adapts).
+    fn after_block(
+        &mut self,
+        model: &DeviceModel,
+        li: usize,
+        x: Tensor,
+        t: usize,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<Tensor, DeviceError> {
+        let x = self.memory_layer(model, li, x, self.batch, t, reads)?;
+        match model.adapter.as_ref().filter(|_| adapts) {
+            Some(ad) => ad.apply(li, x, model.cfg.hidden, model.dtype),
+            None => Ok(x),
+        }
+    }
+
+    /// [`DeviceState::blocks`] of a fixed-shape pass on CUDA, through the fused kernels
+    /// (`fused.rs`; docs/device.md, "Fused kernels"): 13 kernels a block where the
+    /// composed ops launch about 29. The rows' positions are `pos` (t u32 on the device).
+    #[cfg(feature = "cuda")]
+    fn fused_blocks(
+        &mut self,
+        model: &DeviceModel,
+        ids: &Tensor,
+        pos: &Tensor,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<Tensor, DeviceError> {
+        use super::fused;
+        let c = &model.cfg;
+        let (b, t) = (self.batch, ids.dims1()?);
+        let h = fused::Heads {
+            heads: c.heads,
+            kv: c.kv_heads,
+            dim: c.head_dim,
+        };
+        let (g, r) = (b * h.kv, c.heads / c.kv_heads * t);
+        let n = self.columns.dims()[1];
+        let halves = matches!(c.rope_style, RopeStyle::Halves);
+        let mut x = self.embed(model, ids)?;
+        for (li, blk) in model.blocks.iter().enumerate() {
+            let hn = rms_norm(&x, &blk.attn_norm, c.rms_eps)?;
+            let qkv = hn.matmul(&blk.wqkv.t()?)?;
+            let (k, v) = (&self.k[li], &self.v[li]);
+            let q = fused::rope_store(
+                &qkv,
+                blk.bqkv.as_ref(),
+                (&model.cos, &model.sin),
+                pos,
+                (k, v),
+                h,
+                halves,
+            )?;
+            // b × KV × (group·t) × n scores (scaled through the query rows), then the
+            // weights chunk-major: one product per chunk of positions, summed per row.
+            let att = q.reshape((b, h.kv, r, h.dim))?.matmul(&k.t()?)?;
+            let att = fused::masked_softmax(&att.reshape((g, r, n))?, pos, ATTN_CHUNK)?;
+            let values = v.reshape((g, n / ATTN_CHUNK, ATTN_CHUNK, h.dim))?;
+            let o = fused::chunk_sum(&att.matmul(&values)?, b, h)?;
+            let (sum, hn) =
+                fused::add_rms_norm(&x, &o.matmul(&blk.wo.t()?)?, &blk.ffn_norm, c.rms_eps)?;
+            let a = fused::silu_mul(&hn.matmul(&blk.wgu.t()?)?)?;
+            x = (sum + a.matmul(&blk.wdown.t()?)?)?;
+            x = self.after_block(model, li, x, t, reads, adapts)?;
         }
         Ok(x)
     }
@@ -1412,9 +1533,10 @@ mod tests {
     }
 
     /// Two plans of decoding passes (one row, drafts of three with all logits, two
-    /// rejected, forced pairs with the last logits), with graphs' fixed-shape passes or not,
-    /// after a prefix that puts the prompt across the cache's first two attention chunks.
-    fn passes(model: &DeviceModel, graphs: bool) -> Vec<Vec<f32>> {
+    /// rejected, forced pairs with the last logits), with graphs' fixed-shape passes (after
+    /// a warm-up) or not, after a prefix that puts the prompt across the cache's first two
+    /// attention chunks.
+    fn passes(model: &DeviceModel, graphs: bool, fused: bool) -> Vec<Vec<f32>> {
         let (tokens, start) = example();
         let filler: Vec<u32> = tokens
             .iter()
@@ -1425,6 +1547,9 @@ mod tests {
         let prefix = model.prefix(&filler, 2).unwrap();
         let mut st = model.state(2, filler.len() + tokens.len() + 8, 32).unwrap();
         st.set_graphs(graphs);
+        st.set_fused(fused);
+        // Its passes leave nothing behind: the plans below equal the host-positioned ones.
+        st.warm_up(model, &prefix, 4).unwrap();
         let mut out = Vec::new();
         for shift in [0, 3] {
             st.reset(Some(&prefix)).unwrap();
@@ -1454,7 +1579,7 @@ mod tests {
         let adapter = MemoryWeights::from_tensors(acfg.clone(), &live_weights(&acfg, 5)).unwrap();
         for w in [None, Some(&memory), Some(&adapter)] {
             let dev = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, 2 * ATTN_CHUNK).unwrap();
-            let (host, fixed) = (passes(&dev, false), passes(&dev, true));
+            let (host, fixed) = (passes(&dev, false, false), passes(&dev, true, false));
             assert_eq!(host.len(), fixed.len());
             for (a, b) in host.iter().zip(&fixed) {
                 assert_eq!(a.len(), b.len());
@@ -1462,6 +1587,38 @@ mod tests {
             }
             // The second plan's prompt differs: so do its logits (M was rewritten).
             assert!(max_diff(&host[..1], &host[5..6]) > 1e-3);
+        }
+    }
+
+    /// Needs a GPU (`cargo test --features cuda` where one is; docs/device.md, "Fused
+    /// kernels"): the fused kernels' graphs give the logits of candle's composed ops and of
+    /// the CPU device, with no memory, with the memory module and with the adapter.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn fused_passes_on_cuda_equal_the_composed_ones() {
+        let (_dir, g) = tiny_file(9);
+        let cfg = tiny_cfg();
+        let memory = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 4)).unwrap();
+        let acfg = tiny_adapter_cfg();
+        let adapter = MemoryWeights::from_tensors(acfg.clone(), &live_weights(&acfg, 5)).unwrap();
+        let gpu = Backend::Cuda(0).device().unwrap();
+        let n = 2 * ATTN_CHUNK;
+        for w in [None, Some(&memory), Some(&adapter)] {
+            let cpu = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, n).unwrap();
+            let want = passes(&cpu, false, false);
+            let scale = want.iter().flatten().fold(0f32, |m, x| m.max(x.abs()));
+            // f32: summation order only; bf16: rounding, a few per cent of the logits.
+            for (dt, tol) in [(DType::F32, 1e-3), (DType::BF16, 0.05 * scale)] {
+                let dev = DeviceModel::load(&g, w, &gpu, dt, n).unwrap();
+                let fused = passes(&dev, true, true);
+                let composed = passes(&dev, true, false);
+                assert_eq!(fused.len(), want.len());
+                let (e_f, e_c) = (max_diff(&fused, &want), max_diff(&composed, &want));
+                assert!(
+                    e_f < tol && e_c < tol,
+                    "{dt:?}: fused {e_f}, composed {e_c}"
+                );
+            }
         }
     }
 

@@ -2,6 +2,8 @@
 //! llama/qwen2 decoder with its KV caches, the tokenizer, and greedy generation.
 
 pub mod device;
+#[cfg(feature = "cuda")]
+mod fused;
 pub mod generate;
 pub mod gguf;
 pub mod kv_cache;

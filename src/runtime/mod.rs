@@ -150,6 +150,9 @@ pub struct RuntimeOptions {
     /// On CUDA, decoding passes replayed as captured graphs
     /// (`DeviceState::set_graphs`; docs/device.md, "Graphs"): the same plans, fewer launches.
     pub device_graphs: bool,
+    /// On CUDA, decoding passes through the fused kernels (`DeviceState::set_fused`;
+    /// docs/device.md, "Fused kernels"): about half the launches of a pass.
+    pub device_fused: bool,
 }
 
 impl RuntimeOptions {
@@ -182,6 +185,7 @@ impl Default for RuntimeOptions {
             device: Backend::Cpu,
             device_dtype: candle_core::DType::F16,
             device_graphs: true,
+            device_fused: true,
         }
     }
 }
@@ -498,10 +502,15 @@ impl Runtime {
                 let mut state = model.state(branches, context, opts.max_task_tokens)?;
                 state.set_without_book(opts.without_book);
                 state.set_graphs(opts.device_graphs && model.device().is_cuda());
-                let prefixes = domains
+                state.set_fused(opts.device_fused);
+                let prefixes: Vec<_> = domains
                     .iter()
                     .map(|d| model.prefix(d.prefix.tokens(), branches))
                     .collect::<Result<_, _>>()?;
+                // The passes' graphs are captured here, not in the first plan.
+                if let Some(p) = prefixes.first() {
+                    state.warm_up(&model, p, opts.draft() + 1)?;
+                }
                 Some(Gpu {
                     model,
                     state,
