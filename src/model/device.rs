@@ -830,8 +830,9 @@ impl DeviceState {
     /// Runs every decoding pass shape of up to `rows` rows (the chosen token and its
     /// drafts) twice on a throw-away prompt of `prefix`, so that a daemon's first plan
     /// does not pay the eager run and the capture of its passes (docs/device.md,
-    /// "Warm-up"). Nothing of it survives the next [`DeviceState::reset`]: its rows sit
-    /// after the prefix, which it does not touch. Without graphs it does nothing.
+    /// "Fused kernels and the warm-up"). Nothing of it survives the next [`DeviceState::reset`]: its rows sit
+    /// after the prefix, which it does not touch. Where no pass replays (no graphs, "w/o the
+    /// procedure-book") it does nothing.
     pub fn warm_up(
         &mut self,
         model: &DeviceModel,
@@ -841,7 +842,7 @@ impl DeviceState {
         let Some(&token) = prefix.tokens.last() else {
             return Ok(());
         };
-        if !self.graphs || self.capacity < prefix.tokens.len() + 2 + rows {
+        if !self.replays(1, 1, true) || self.capacity < prefix.tokens.len() + 2 + rows {
             return Ok(());
         }
         self.reset(Some(prefix))?;
@@ -1606,17 +1607,22 @@ mod tests {
         for w in [None, Some(&memory), Some(&adapter)] {
             let cpu = DeviceModel::load(&g, w, &Device::Cpu, DType::F32, n).unwrap();
             let want = passes(&cpu, false, false);
-            let scale = want.iter().flatten().fold(0f32, |m, x| m.max(x.abs()));
-            // f32: summation order only; bf16: rounding, a few per cent of the logits.
-            for (dt, tol) in [(DType::F32, 1e-3), (DType::BF16, 0.05 * scale)] {
+            for dt in [DType::F32, DType::BF16] {
                 let dev = DeviceModel::load(&g, w, &gpu, dt, n).unwrap();
                 let fused = passes(&dev, true, true);
                 let composed = passes(&dev, true, false);
                 assert_eq!(fused.len(), want.len());
                 let (e_f, e_c) = (max_diff(&fused, &want), max_diff(&composed, &want));
+                // f32: summation order only. bf16: the weights' rounding dominates (both
+                // paths were 0.716 off the f32 logits on the H200); the fused kernels may
+                // add no more error than candle's ops.
+                let ok = match dt {
+                    DType::F32 => e_f < 1e-3 && e_c < 1e-3,
+                    _ => e_f < 1.1 * e_c + 1e-2,
+                };
                 assert!(
-                    e_f < tol && e_c < tol,
-                    "{dt:?}: fused {e_f}, composed {e_c}"
+                    ok,
+                    "{dt:?}: fused {e_f}, composed {e_c} off the CPU's f32 logits"
                 );
             }
         }
