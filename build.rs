@@ -1,5 +1,5 @@
 //! Builds the fused CUDA kernels (src/model/kernels.cu) to PTX when the `cuda` feature is
-//! on (docs/device.md, "Fused kernels"); a CPU build compiles nothing here.
+//! on (docs/device.md, "Fused kernels and the warm-up"); a CPU build compiles nothing.
 //! Env: CUDA_ROOT (nvcc is CUDA_ROOT/bin/nvcc, else the one on PATH) and CUDA_COMPUTE_CAP
 //! (90 for the H100/H200 when unset; 87 for a Jetson Orin).
 use std::path::PathBuf;

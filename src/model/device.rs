@@ -829,10 +829,10 @@ impl DeviceState {
 
     /// Runs every decoding pass shape of up to `rows` rows (the chosen token and its
     /// drafts) twice on a throw-away prompt of `prefix`, so that a daemon's first plan
-    /// does not pay the eager run and the capture of its passes (docs/device.md,
-    /// "Fused kernels and the warm-up"). Nothing of it survives the next [`DeviceState::reset`]: its rows sit
-    /// after the prefix, which it does not touch. Where no pass replays (no graphs, "w/o the
-    /// procedure-book") it does nothing.
+    /// does not pay the eager run and the capture of its passes (docs/device.md, "Fused
+    /// kernels and the warm-up"). Nothing of it survives the next [`DeviceState::reset`]:
+    /// its rows sit after the prefix, which it does not touch. Where no pass replays (no
+    /// graphs, "w/o the procedure-book") it does nothing.
     pub fn warm_up(
         &mut self,
         model: &DeviceModel,
@@ -1267,8 +1267,8 @@ impl DeviceState {
     }
 
     /// [`DeviceState::blocks`] of a fixed-shape pass on CUDA, through the fused kernels
-    /// (`fused.rs`; docs/device.md, "Fused kernels"): 13 kernels a block where the
-    /// composed ops launch about 29. The rows' positions are `pos` (t u32 on the device).
+    /// (`fused.rs`; docs/device.md, "Fused kernels and the warm-up"): 13 kernels a block
+    /// where the composed ops launch about 29. The rows' positions are `pos` (t u32 on the device).
     #[cfg(feature = "cuda")]
     fn fused_blocks(
         &mut self,

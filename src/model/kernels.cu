@@ -1,7 +1,7 @@
 // Fused kernels of a fixed-shape decoding pass on CUDA (src/model/fused.rs; docs/device.md,
-// "Fused kernels"). A replayed pass is bound by how many kernels it launches, not by
-// arithmetic: each kernel here does what four to seven of candle's did, on the layouts the
-// products around it want. Arithmetic is in f32; T is the model's dtype.
+// "Fused kernels and the warm-up"). A replayed pass is bound by how many kernels it
+// launches, not by arithmetic: each kernel here does what two to seven of candle's did, on
+// the layouts the products around it want. Arithmetic is in f32; T is the model's dtype.
 //
 // Built to PTX by build.rs (nvcc, CUDA_COMPUTE_CAP) when the `cuda` feature is on.
 #include <cuda_bf16.h>

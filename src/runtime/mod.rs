@@ -151,7 +151,7 @@ pub struct RuntimeOptions {
     /// (`DeviceState::set_graphs`; docs/device.md, "Graphs"): the same plans, fewer launches.
     pub device_graphs: bool,
     /// On CUDA, decoding passes through the fused kernels (`DeviceState::set_fused`;
-    /// docs/device.md, "Fused kernels"): about half the launches of a pass.
+    /// docs/device.md, "Fused kernels and the warm-up"): about half the launches of a pass.
     pub device_fused: bool,
 }
 
