@@ -186,6 +186,27 @@ fn signal(child: &Child, sig: &str) {
     assert!(ok, "kill -{sig}");
 }
 
+/// Waits until every thread of `child` is stopped: `kill -STOP` returns once the signal is
+/// sent, while the process may run on another core a little longer (seen under load).
+fn wait_stopped(child: &Child) {
+    let state = |stat: String| {
+        stat.rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['T', 't']))
+    };
+    let stopped = || {
+        std::fs::read_dir(format!("/proc/{}/task", child.id())).is_ok_and(|tasks| {
+            tasks
+                .flatten()
+                .all(|t| std::fs::read_to_string(t.path().join("stat")).is_ok_and(state))
+        })
+    };
+    let t0 = Instant::now();
+    while !stopped() {
+        assert!(t0.elapsed() < TIMEOUT, "the process does not stop");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 /// This test binary as the child process `role` against `instance`.
 fn child(role: &str, instance: &str) -> Command {
     let mut cmd = Command::new(std::env::current_exe().expect("exe"));
@@ -789,6 +810,7 @@ fn dead_daemon_being_removed(
         std::thread::sleep(Duration::from_millis(1));
     }
     signal(&remover.0, "STOP");
+    wait_stopped(&remover.0);
     let left = padding_left(cfg, instance);
     assert!(
         left > 0,
