@@ -1013,16 +1013,15 @@ impl DeviceState {
     ) -> Result<(), DeviceError> {
         let t = r.inputs.dims1()? / 2;
         let ids = r.inputs.narrow(0, 0, t)?;
-        let at = Positions::Device {
-            pos: r.inputs.narrow(0, t, t)?,
-        };
+        let pos = r.inputs.narrow(0, t, t)?;
         #[cfg(feature = "cuda")]
-        let x = match (&at, self.fused && model.device.is_cuda()) {
-            (Positions::Device { pos }, true) => self.fused_blocks(model, &ids, pos, reads, adapts),
-            _ => self.blocks(model, &ids, &at, reads, adapts),
-        }?;
+        let x = if self.fused && model.device.is_cuda() {
+            self.fused_blocks(model, &ids, &pos, reads, adapts)?
+        } else {
+            self.blocks(model, &ids, &Positions::Device { pos }, reads, adapts)?
+        };
         #[cfg(not(feature = "cuda"))]
-        let x = self.blocks(model, &ids, &at, reads, adapts)?;
+        let x = self.blocks(model, &ids, &Positions::Device { pos }, reads, adapts)?;
         let tail = r.out.dims()[0] / self.batch;
         r.out
             .slice_set(&model.head(&x, self.batch, t, tail)?, 0, 0)?;
@@ -1268,7 +1267,8 @@ impl DeviceState {
 
     /// [`DeviceState::blocks`] of a fixed-shape pass on CUDA, through the fused kernels
     /// (`fused.rs`; docs/device.md, "Fused kernels and the warm-up"): 13 kernels a block
-    /// where the composed ops launch about 29. The rows' positions are `pos` (t u32 on the device).
+    /// where the composed ops launch about 29. The rows' positions are `pos` (t u32 on the
+    /// device).
     #[cfg(feature = "cuda")]
     fn fused_blocks(
         &mut self,
@@ -1592,8 +1592,9 @@ mod tests {
     }
 
     /// Needs a GPU (`cargo test --features cuda` where one is; docs/device.md, "Fused
-    /// kernels"): the fused kernels' graphs give the logits of candle's composed ops and of
-    /// the CPU device, with no memory, with the memory module and with the adapter.
+    /// kernels and the warm-up"): the fused kernels' graphs give the logits of candle's
+    /// composed ops and of the CPU device, with no memory, with the memory module and with
+    /// the adapter.
     #[cfg(feature = "cuda")]
     #[test]
     fn fused_passes_on_cuda_equal_the_composed_ones() {
