@@ -100,7 +100,20 @@ impl Backend {
             Backend::Cuda(_) if !candle_core::utils::cuda_is_available() => {
                 Err(DeviceError::NoCuda)
             }
-            Backend::Cuda(n) => Ok(Device::new_cuda(n)?),
+            Backend::Cuda(n) => {
+                let device = Device::new_cuda(n)?;
+                #[cfg(feature = "cuda")]
+                if let Device::Cuda(cd) = &device {
+                    // SAFETY: a device of ours launches on its thread's one stream (candle's
+                    // per-thread stream; nothing here makes another), so no buffer crosses
+                    // streams. cudarc would otherwise create and destroy two CUDA events
+                    // with every buffer (driver calls under the context's lock, for a sync
+                    // that one stream never needs), which runtimes on several threads of
+                    // one process contend for (docs/device.md, "Several runtimes").
+                    unsafe { cd.disable_event_tracking() };
+                }
+                Ok(device)
+            }
         }
     }
 }
