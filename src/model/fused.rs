@@ -1,8 +1,8 @@
 //! The fused kernels of a fixed-shape decoding pass on CUDA (`kernels.cu`, built to PTX by
 //! build.rs; docs/device.md, "Fused kernels and the warm-up"). A replayed pass costs what
 //! it launches, so each of these does the work of two to seven of candle's kernels, on the
-//! layouts the products around it want. Every tensor is the model's dtype (f32, f16 or bf16) unless
-//! said otherwise, and contiguous.
+//! layouts the products around it want. Every tensor is the model's dtype (f32, f16 or
+//! bf16) unless said otherwise, and contiguous.
 
 use candle_core::cuda::cudarc::driver::{
     CudaSlice, CudaView, DeviceRepr, LaunchArgs, LaunchConfig, PushKernelArg,
