@@ -5,15 +5,18 @@
 //! memory-less baseline's adapter, `graph::read_adapter`, on the plan rows).
 //!
 //! A [`DeviceState`] holds B sequences (1 for greedy, 2 for the contrastive branches)
-//! that always take the same tokens: the prompt runs through all of them at once (so they
-//! share it without a copy), and only the runtime procedure R differs between them. Only
-//! the last row's logits of each sequence come back to the host. The CPU path
+//! that always take the same tokens: the prompt runs once on CUDA (once per sequence
+//! elsewhere) and its keys and values go to every sequence's cache, and only the runtime
+//! procedure R differs between them. Only the last rows' logits of each sequence come back
+//! to the host (on CUDA into page-locked memory that each pass shape allocates once). The CPU path
 //! (`llama::Model`, our own quantized kernels) is not touched; on candle's CPU device this
 //! forward serves as a check of the GPU code without a GPU (tests/device.rs).
 
 use std::collections::HashMap;
 use std::sync::Arc;
 
+#[cfg(feature = "cuda")]
+use candle_core::cuda::cudarc::driver::PinnedHostSlice;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::ops::{rms_norm, softmax_last_dim};
 use candle_nn::rotary_emb::{rope, rope_i};
@@ -487,6 +490,7 @@ impl DeviceModel {
             fused: self.device.is_cuda(),
             columns: Tensor::arange(0, slots as u32, &self.device)?.unsqueeze(0)?,
             passes: HashMap::new(),
+            last: None,
         })
     }
 
@@ -504,7 +508,6 @@ impl DeviceModel {
         }))
     }
 
-    /// The next-token logits (B × vocab, f32) of the last row of each sequence.
     /// The logits after each of the last `tail` rows of every sequence: (b·tail) × vocab.
     fn head(&self, x: &Tensor, b: usize, t: usize, tail: usize) -> Result<Tensor, DeviceError> {
         let d = self.cfg.hidden;
@@ -587,9 +590,10 @@ pub struct DeviceState {
     fused: bool,
     /// The cache's positions (1 × its length, u32): what the device-built mask compares.
     columns: Tensor,
-    /// The fixed-shape decoding passes met so far, by (rows, logits rows, reads memory,
-    /// adapts): what fixes the kernels a pass launches.
-    passes: HashMap<(usize, usize, bool, bool), Replay>,
+    /// The fixed-shape decoding passes met so far, by what fixes the kernels they launch.
+    passes: HashMap<PassKey, Replay>,
+    /// The pass whose page-locked buffer holds the last logits (none: `logits` does).
+    last: Option<PassKey>,
 }
 
 /// Where a forward pass's rows sit in the sequences.
@@ -617,9 +621,16 @@ struct Replay {
     inputs: Tensor,
     /// The logits after the last rows: (B · tail) × vocab, f32.
     out: Tensor,
+    /// `out` on the host, page-locked: the copy runs at the bus's speed (about twice that
+    /// of pageable memory, which the driver stages) into memory allocated once.
+    #[cfg(feature = "cuda")]
+    host: Option<PinnedHostSlice<f32>>,
     #[cfg(feature = "cuda")]
     stage: Stage,
 }
+
+/// What tells a fixed-shape pass apart: (rows, logits rows, reads memory, adapts).
+type PassKey = (usize, usize, bool, bool);
 
 /// A pass's way to a graph: the first run fills candle's cache of kernel parameters
 /// (capture may not copy from the host), the second is captured, the rest replay it.
@@ -643,12 +654,49 @@ unsafe impl Send for Graph {}
 
 impl Replay {
     fn new(dev: &Device, t: usize, rows: usize, vocab: usize) -> Result<Self, DeviceError> {
+        #[cfg(feature = "cuda")]
+        let host = match dev {
+            Device::Cuda(cd) => {
+                use candle_core::cuda::WrapErr;
+                // SAFETY: the memory is unset until a pass's logits are copied into it,
+                // and it is read only after such a copy (`DeviceState::last`).
+                let pinned = unsafe {
+                    cd.cuda_stream()
+                        .context()
+                        .alloc_pinned_with_flags::<f32>(rows * vocab, 0)
+                };
+                Some(pinned.w()?)
+            }
+            _ => None,
+        };
         Ok(Self {
             inputs: Tensor::zeros(2 * t, DType::U32, dev)?,
             out: Tensor::zeros((rows, vocab), DType::F32, dev)?,
             #[cfg(feature = "cuda")]
+            host,
+            #[cfg(feature = "cuda")]
             stage: Stage::Cold,
         })
+    }
+
+    /// Brings the pass's logits to the host and waits for them: into `host` on CUDA
+    /// (true), else into `logits` (false).
+    fn read_out(&mut self, logits: &mut Vec<f32>) -> Result<bool, DeviceError> {
+        #[cfg(feature = "cuda")]
+        if let (Some(host), Device::Cuda(cd)) = (&mut self.host, self.out.device()) {
+            use candle_core::cuda::WrapErr;
+            let (storage, _) = self.out.storage_and_layout();
+            let candle_core::Storage::Cuda(cs) = &*storage else {
+                return Err(DeviceError::Use("logits of a CUDA pass off the GPU".into()));
+            };
+            cd.cuda_stream()
+                .memcpy_dtoh(cs.as_cuda_slice::<f32>()?, host)
+                .w()?;
+            host.as_slice().w()?;
+            return Ok(true);
+        }
+        *logits = self.out.flatten_all()?.to_vec1::<f32>()?;
+        Ok(false)
     }
 }
 
@@ -672,6 +720,15 @@ impl DeviceState {
 
     /// The logits of the last forward pass: `vocab` per sequence, sequence-major.
     pub fn logits(&self) -> &[f32] {
+        #[cfg(feature = "cuda")]
+        if let Some(host) = self
+            .last
+            .and_then(|k| self.passes.get(&k))
+            .and_then(|r| r.host.as_ref())
+        {
+            // The pass waited for its copy: this wait finds it done.
+            return host.as_slice().unwrap_or_default();
+        }
         &self.logits
     }
 
@@ -687,6 +744,7 @@ impl DeviceState {
         self.len = 0;
         self.plan_start = usize::MAX;
         self.logits.clear();
+        self.last = None;
         let Some(p) = prefix else {
             self.prefix = None;
             return Ok(());
@@ -954,12 +1012,11 @@ impl DeviceState {
         if self.replays(tail, t, pos >= self.plan_start) {
             self.replay(model, tokens, tail, reads, adapts)?;
         } else {
-            let ids = Tensor::from_slice(tokens, t, &model.device)?;
-            let x = self.blocks(model, &ids, &Positions::Host { pos }, reads, adapts)?;
+            let x = self.eager(model, tokens, tail, reads, adapts)?;
+            self.logits.clear();
+            self.last = None;
             if tail > 0 {
                 self.read_logits(&model.head(&x, b, t, tail)?)?;
-            } else {
-                self.logits.clear();
             }
         }
         if let Some(ms) = &mut self.memory
@@ -969,6 +1026,33 @@ impl DeviceState {
         }
         self.len += t;
         Ok(())
+    }
+
+    /// A pass launched one kernel at a time, at the next positions: the residual stream
+    /// after the last block (b·t × D; b = 1 for a prompt that every sequence shares, run
+    /// once on CUDA). On CUDA it goes through the fused kernels (unless turned off), whose
+    /// attention reads the whole cache; elsewhere through candle's ops, over the positions
+    /// so far.
+    #[cfg_attr(not(feature = "cuda"), allow(unused_variables))]
+    fn eager(
+        &mut self,
+        model: &DeviceModel,
+        tokens: &[u32],
+        tail: usize,
+        reads: bool,
+        adapts: bool,
+    ) -> Result<Tensor, DeviceError> {
+        let (dev, t, pos) = (&model.device, tokens.len(), self.len);
+        let ids = Tensor::from_slice(tokens, t, dev)?;
+        #[cfg(feature = "cuda")]
+        if self.fused && dev.is_cuda() {
+            let at = Tensor::arange(pos as u32, (pos + t) as u32, dev)?;
+            // Rows that neither read memory nor adapt, with no logits wanted, are the same
+            // in every sequence.
+            let b = if tail == 0 && !reads && !adapts { 1 } else { self.batch };
+            return self.fused_blocks(model, &ids, &at, b, reads, adapts);
+        }
+        self.blocks(model, &ids, &Positions::Host { pos }, reads, adapts)
     }
 
     /// Whether a pass of `t` rows with the logits of the last `tail` runs with its
@@ -1000,14 +1084,18 @@ impl DeviceState {
             Some(r) => r,
             None => Replay::new(dev, t, self.batch * tail, model.cfg.vocab)?,
         };
+        self.last = None;
         let ran = r
             .inputs
             .slice_set(&Tensor::from_slice(&rows[..2 * t], 2 * t, dev)?, 0, 0)
             .map_err(DeviceError::from)
             .and_then(|()| self.run(model, &mut r, reads, adapts))
-            .and_then(|()| self.read_logits(&r.out));
+            .and_then(|()| r.read_out(&mut self.logits));
         self.passes.insert(key, r);
-        ran
+        if ran? {
+            self.last = Some(key);
+        }
+        Ok(())
     }
 
     /// The logits of a pass, brought to the host (candle's copy is the vector kept).
@@ -1029,7 +1117,7 @@ impl DeviceState {
         let pos = r.inputs.narrow(0, t, t)?;
         #[cfg(feature = "cuda")]
         let x = if self.fused && model.device.is_cuda() {
-            self.fused_blocks(model, &ids, &pos, reads, adapts)?
+            self.fused_blocks(model, &ids, &pos, self.batch, reads, adapts)?
         } else {
             self.blocks(model, &ids, &Positions::Device { pos }, reads, adapts)?
         };
@@ -1119,7 +1207,7 @@ impl DeviceState {
         let (b, t) = (self.batch, ids.dims1()?);
         let (hd, heads, kvh) = (c.head_dim, c.heads, c.kv_heads);
         let group = heads / kvh;
-        let mut x = self.embed(model, ids)?;
+        let mut x = self.embed(model, ids, b)?;
         // Rotary tables of the rows, the positions attention reads, the additive mask
         // (group·t × n) and where the rows' keys and values go.
         let (cos, sin, n, mask, write) = match at {
@@ -1243,14 +1331,14 @@ impl DeviceState {
             let gu = h.matmul(&blk.wgu.t()?)?;
             let a = (gu.narrow(1, 0, c.ffn)?.silu()? * gu.narrow(1, c.ffn, c.ffn)?)?;
             x = (x + a.matmul(&blk.wdown.t()?)?)?;
-            x = self.after_block(model, li, x, t, reads, adapts)?;
+            x = self.after_block(model, li, x, b, t, reads, adapts)?;
         }
         Ok(x)
     }
 
-    /// The rows `ids` (t of them) embedded for every sequence: B·t × D.
-    fn embed(&self, model: &DeviceModel, ids: &Tensor) -> Result<Tensor, DeviceError> {
-        let (b, t, d) = (self.batch, ids.dims1()?, model.cfg.hidden);
+    /// The rows `ids` (t of them) embedded for each of `b` sequences: b·t × D.
+    fn embed(&self, model: &DeviceModel, ids: &Tensor, b: usize) -> Result<Tensor, DeviceError> {
+        let (t, d) = (ids.dims1()?, model.cfg.hidden);
         let x = model.embed.index_select(ids, 0)?; // t × D
         if b == 1 {
             return Ok(x);
@@ -1261,39 +1349,46 @@ impl DeviceState {
             .reshape((b * t, d))?)
     }
 
-    /// What follows block `li`: the memory layer, then the adapter (on the rows it adapts).
+    /// What follows block `li` (rows of `b` sequences): the memory layer, then the adapter
+    /// (on the rows it adapts).
+    #[allow(clippy::too_many_arguments)]
     fn after_block(
         &mut self,
         model: &DeviceModel,
         li: usize,
         x: Tensor,
+        b: usize,
         t: usize,
         reads: bool,
         adapts: bool,
     ) -> Result<Tensor, DeviceError> {
-        let x = self.memory_layer(model, li, x, self.batch, t, reads)?;
+        let x = self.memory_layer(model, li, x, b, t, reads)?;
         match model.adapter.as_ref().filter(|_| adapts) {
             Some(ad) => ad.apply(li, x, model.cfg.hidden, model.dtype),
             None => Ok(x),
         }
     }
 
-    /// [`DeviceState::blocks`] of a fixed-shape pass on CUDA, through the fused kernels
-    /// (`fused.rs`; docs/device.md, "Fused kernels and the warm-up"): 13 kernels a block
-    /// where the composed ops launch about 29. The rows' positions are `pos` (t u32 on the
-    /// device).
+    /// [`DeviceState::blocks`] on CUDA through the fused kernels (`fused.rs`; docs/device.md,
+    /// "Fused kernels and the warm-up"): 13 kernels a block where the composed ops launch
+    /// about 29. The rows' positions are `pos` (t u32 on the device); attention reads the
+    /// whole cache under the rows' masks. With `b` = 1 of several sequences the rows are a
+    /// prompt that every sequence shares: they run once, and their keys and values go to
+    /// every sequence's cache.
     #[cfg(feature = "cuda")]
+    #[allow(clippy::too_many_arguments)]
     fn fused_blocks(
         &mut self,
         model: &DeviceModel,
         ids: &Tensor,
         pos: &Tensor,
+        b: usize,
         reads: bool,
         adapts: bool,
     ) -> Result<Tensor, DeviceError> {
         use super::fused;
         let c = &model.cfg;
-        let (b, t) = (self.batch, ids.dims1()?);
+        let t = ids.dims1()?;
         let h = fused::Heads {
             heads: c.heads,
             kv: c.kv_heads,
@@ -1302,20 +1397,22 @@ impl DeviceState {
         let (g, r) = (b * h.kv, c.heads / c.kv_heads * t);
         let n = self.columns.dims()[1];
         let halves = matches!(c.rope_style, RopeStyle::Halves);
-        let mut x = self.embed(model, ids)?;
+        let mut x = self.embed(model, ids, b)?;
         for (li, blk) in model.blocks.iter().enumerate() {
             let hn = rms_norm(&x, &blk.attn_norm, c.rms_eps)?;
             let qkv = hn.matmul(&blk.wqkv.t()?)?;
-            let (k, v) = (&self.k[li], &self.v[li]);
             let q = fused::rope_store(
                 &qkv,
                 blk.bqkv.as_ref(),
                 (&model.cos, &model.sin),
                 pos,
-                (k, v),
+                (&self.k[li], &self.v[li]),
                 h,
                 halves,
             )?;
+            // The caches of the rows' sequences (all of them, or the first one, which
+            // holds the shared prompt like the others).
+            let (k, v) = (self.k[li].narrow(0, 0, b)?, self.v[li].narrow(0, 0, b)?);
             // b × KV × (group·t) × n scores (scaled through the query rows), then the
             // weights chunk-major: one product per chunk of positions, summed per row.
             let att = q.reshape((b, h.kv, r, h.dim))?.matmul(&k.t()?)?;
@@ -1326,7 +1423,7 @@ impl DeviceState {
                 fused::add_rms_norm(&x, &o.matmul(&blk.wo.t()?)?, &blk.ffn_norm, c.rms_eps)?;
             let a = fused::silu_mul(&hn.matmul(&blk.wgu.t()?)?)?;
             x = (sum + a.matmul(&blk.wdown.t()?)?)?;
-            x = self.after_block(model, li, x, t, reads, adapts)?;
+            x = self.after_block(model, li, x, b, t, reads, adapts)?;
         }
         Ok(x)
     }

@@ -91,9 +91,11 @@ pub(super) struct Heads {
 
 /// The q, k and v rows of a pass out of the q/k/v product (b·t × (heads + 2 kv)·dim, its
 /// bias added first): returns q rotated (b × heads × t × dim); k rotated and v go straight
-/// into the caches (b × kv × cap × dim) at the rows' positions `pos` (t, u32). Rotary
-/// tables: positions × dim/2; `halves` pairs j with j + dim/2, else 2j with 2j + 1.
-/// Replaces three copies, two rotary kernels and two scatters.
+/// into the caches (b·replicas × kv × cap × dim) at the rows' positions `pos` (t, u32), the
+/// rows of sequence s into cache sequences s·replicas.. (s + 1)·replicas: with one
+/// sequence of rows, a prompt that all the caches' sequences share. Rotary tables:
+/// positions × dim/2; `halves` pairs j with j + dim/2, else 2j with 2j + 1. Replaces three
+/// copies, two rotary kernels and two scatters.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn rope_store(
     qkv: &Tensor,
@@ -105,10 +107,14 @@ pub(super) fn rope_store(
     halves: bool,
 ) -> Result<Tensor> {
     let (bt, width) = qkv.dims2()?;
-    let (b, kv, cap, dim) = k.dims4()?;
+    let (seqs, kv, cap, dim) = k.dims4()?;
     let t = pos.dims1()?;
+    let b = bt / t.max(1);
     if width != (h.heads + 2 * h.kv) * h.dim
+        || t == 0
         || bt != b * t
+        || b == 0
+        || seqs % b != 0
         || (kv, dim) != (h.kv, h.dim)
         || v.dims() != k.dims()
         || cos.dims2()?.1 != dim / 2
@@ -124,7 +130,7 @@ pub(super) fn rope_store(
     }
     by_dtype!(
         qkv.dtype(),
-        rope_store_t(qkv, bias, cos, sin, pos, k, v, h, cap, halves)
+        rope_store_t(qkv, bias, cos, sin, pos, k, v, h, (b, seqs / b, cap), halves)
     )
 }
 
@@ -139,11 +145,11 @@ fn rope_store_t<T: CudaDType + DeviceRepr>(
     k: &Tensor,
     v: &Tensor,
     h: Heads,
-    cap: usize,
+    (b, replicas, cap): (usize, usize, usize),
     halves: bool,
 ) -> Result<Tensor> {
     let dev = cuda(qkv)?;
-    let (b, t) = (k.dims()[0], pos.dims1()?);
+    let t = pos.dims1()?;
     let (s_qkv, l_qkv) = qkv.storage_and_layout();
     let (s_cos, l_cos) = cos.storage_and_layout();
     let (s_sin, l_sin) = sin.storage_and_layout();
@@ -176,7 +182,7 @@ fn rope_store_t<T: CudaDType + DeviceRepr>(
         None => args.arg(&null),
     };
     args.arg(&cos).arg(&sin).arg(&pos).arg(&q).arg(&kc).arg(&vc);
-    let ints = [t, h.heads, h.kv, h.dim, cap, usize::from(halves)].map(|x| x as i32);
+    let ints = [t, h.heads, h.kv, h.dim, cap, usize::from(halves), replicas].map(|x| x as i32);
     for x in &ints {
         args.arg(x);
     }

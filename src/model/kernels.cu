@@ -39,13 +39,15 @@ __device__ float block_reduce(float v, float *shared) {
 
 // The q, k, v rows of a pass out of the q/k/v product (bt × (qd + 2 kvd), sequence-major
 // rows, optional bias): q rotated into q_out (b × heads × t × hd); k rotated and v as it is
-// written straight into the caches (b × kvh × cap × hd) at the rows' positions `pos` (t).
-// Rotary pairs: (j, j + hd/2) for `halves`, (2j, 2j + 1) otherwise; cos and sin are
-// positions × hd/2. Grid (b·t, heads + 2 kvh), block hd/2.
+// written straight into the caches (b·replicas × kvh × cap × hd) at the rows' positions
+// `pos` (t), sequence s's rows into cache sequences s·replicas .. (s + 1)·replicas (a
+// prompt that every sequence shares runs once). Rotary pairs: (j, j + hd/2) for `halves`,
+// (2j, 2j + 1) otherwise; cos and sin are positions × hd/2. Grid (b·t, heads + 2 kvh),
+// block hd/2.
 template <typename T>
 __device__ void rope_store(const T *qkv, const T *bias, const T *cos, const T *sin,
                            const uint32_t *pos, T *q_out, T *k_cache, T *v_cache, int t,
-                           int heads, int kvh, int hd, int cap, int halves) {
+                           int heads, int kvh, int hd, int cap, int halves, int replicas) {
   const int row = blockIdx.x, s = row / t, i = row % t, h = blockIdx.y, j = threadIdx.x;
   const int half = hd / 2, width = (heads + 2 * kvh) * hd;
   const int col = h * hd;  // q heads, then k heads, then v heads: the product's columns
@@ -58,20 +60,29 @@ __device__ void rope_store(const T *qkv, const T *bias, const T *cos, const T *s
     x1 = to_f(from_f<T>(x1 + to_f(bias[col + b])));
   }
   const uint32_t p = pos[i];
-  T *dst;
-  if (h < heads) {
-    dst = q_out + (((size_t)s * heads + h) * t + i) * hd;
-  } else if (h < heads + kvh) {
-    dst = k_cache + (((size_t)s * kvh + (h - heads)) * cap + p) * hd;
-  } else {
-    dst = v_cache + (((size_t)s * kvh + (h - heads - kvh)) * cap + p) * hd;
-    dst[a] = from_f<T>(x0);
-    dst[b] = from_f<T>(x1);
+  if (h >= heads + kvh) {
+    for (int c = 0; c < replicas; ++c) {
+      const size_t seq = (size_t)s * replicas + c;
+      T *dst = v_cache + ((seq * kvh + (h - heads - kvh)) * cap + p) * hd;
+      dst[a] = from_f<T>(x0);
+      dst[b] = from_f<T>(x1);
+    }
     return;
   }
   const float c = to_f(cos[(size_t)p * half + j]), sn = to_f(sin[(size_t)p * half + j]);
-  dst[a] = from_f<T>(x0 * c - x1 * sn);
-  dst[b] = from_f<T>(x0 * sn + x1 * c);
+  const T y0 = from_f<T>(x0 * c - x1 * sn), y1 = from_f<T>(x0 * sn + x1 * c);
+  if (h < heads) {
+    T *dst = q_out + (((size_t)s * heads + h) * t + i) * hd;
+    dst[a] = y0;
+    dst[b] = y1;
+    return;
+  }
+  for (int r = 0; r < replicas; ++r) {
+    const size_t seq = (size_t)s * replicas + r;
+    T *dst = k_cache + ((seq * kvh + (h - heads)) * cap + p) * hd;
+    dst[a] = y0;
+    dst[b] = y1;
+  }
 }
 
 // Softmax of attention scores (g × r × n: g = b·kvh, r = group·t rows, row g_h·t + i of a
@@ -145,9 +156,10 @@ __device__ void add_rms_norm(const T *x, const T *y, const T *w, T *sum, T *h, i
 #define INSTANCES(T, NAME)                                                                    \
   extern "C" __global__ void rope_store_##NAME(                                               \
       const T *qkv, const T *bias, const T *cos, const T *sin, const uint32_t *pos, T *q_out, \
-      T *k_cache, T *v_cache, int t, int heads, int kvh, int hd, int cap, int halves) {       \
+      T *k_cache, T *v_cache, int t, int heads, int kvh, int hd, int cap, int halves,         \
+      int replicas) {                                                                         \
     rope_store<T>(qkv, bias, cos, sin, pos, q_out, k_cache, v_cache, t, heads, kvh, hd, cap,  \
-                  halves);                                                                    \
+                  halves, replicas);                                                          \
   }                                                                                           \
   extern "C" __global__ void masked_softmax_##NAME(const T *att, const uint32_t *pos, T *out, \
                                                    int r, int t, int n, int chunk) {          \
