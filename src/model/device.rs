@@ -1049,7 +1049,11 @@ impl DeviceState {
             let at = Tensor::arange(pos as u32, (pos + t) as u32, dev)?;
             // Rows that neither read memory nor adapt, with no logits wanted, are the same
             // in every sequence.
-            let b = if tail == 0 && !reads && !adapts { 1 } else { self.batch };
+            let b = if tail == 0 && !reads && !adapts {
+                1
+            } else {
+                self.batch
+            };
             return self.fused_blocks(model, &ids, &at, b, reads, adapts);
         }
         self.blocks(model, &ids, &Positions::Host { pos }, reads, adapts)

@@ -128,9 +128,10 @@ pub(super) fn rope_store(
             cos.dims()
         );
     }
+    let shape = (b, seqs / b, cap);
     by_dtype!(
         qkv.dtype(),
-        rope_store_t(qkv, bias, cos, sin, pos, k, v, h, (b, seqs / b, cap), halves)
+        rope_store_t(qkv, bias, cos, sin, pos, k, v, h, shape, halves)
     )
 }
 
