@@ -689,10 +689,11 @@ impl Replay {
             let candle_core::Storage::Cuda(cs) = &*storage else {
                 return Err(DeviceError::Use("logits of a CUDA pass off the GPU".into()));
             };
-            cd.cuda_stream()
-                .memcpy_dtoh(cs.as_cuda_slice::<f32>()?, host)
-                .w()?;
-            host.as_slice().w()?;
+            let stream = cd.cuda_stream();
+            stream.memcpy_dtoh(cs.as_cuda_slice::<f32>()?, host).w()?;
+            // The buffer's own event, which `as_slice` waits for, is recorded only while
+            // cudarc tracks events, and `Backend::device` turns that off: wait here.
+            stream.synchronize().w()?;
             return Ok(true);
         }
         *logits = self.out.flatten_all()?.to_vec1::<f32>()?;
@@ -726,7 +727,7 @@ impl DeviceState {
             .and_then(|k| self.passes.get(&k))
             .and_then(|r| r.host.as_ref())
         {
-            // The pass waited for its copy: this wait finds it done.
+            // The pass waited for its copy (`Replay::read_out`).
             return host.as_slice().unwrap_or_default();
         }
         &self.logits
