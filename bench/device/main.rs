@@ -133,7 +133,7 @@ struct Args {
     draft: Option<usize>,
     /// On CUDA, decoding passes replayed as graphs (`--no-graphs`: launched one by one).
     graphs: bool,
-    /// On CUDA, fixed-shape passes through the fused kernels (`--no-fused`: candle's ops).
+    /// On CUDA, passes through the fused kernels (`--no-fused`: candle's ops).
     fused: bool,
 }
 

@@ -891,10 +891,11 @@ impl DeviceState {
         self.graphs = on;
     }
 
-    /// Fixed-shape passes on CUDA through the fused kernels (`fused.rs`: rotary + cache
-    /// store, masked softmax, chunk sum, residual + norm, SwiGLU) rather than candle's
-    /// composed ops: the same pass in about half the launches. On by default on CUDA; off
-    /// measures what they save (the bench's `--no-fused`). Elsewhere it changes nothing.
+    /// Passes on CUDA (decoding and prompt) through the fused kernels (`fused.rs`: rotary
+    /// and cache store, masked softmax, chunk sum, residual and norm, SwiGLU) rather than
+    /// candle's composed ops: the same pass in about half the launches, a shared prompt
+    /// once. On by default on CUDA; off measures what they save (the bench's
+    /// `--no-fused`). Elsewhere it changes nothing.
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }

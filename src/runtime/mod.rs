@@ -150,8 +150,9 @@ pub struct RuntimeOptions {
     /// On CUDA, decoding passes replayed as captured graphs
     /// (`DeviceState::set_graphs`; docs/device.md, "Graphs"): the same plans, fewer launches.
     pub device_graphs: bool,
-    /// On CUDA, decoding passes through the fused kernels (`DeviceState::set_fused`;
-    /// docs/device.md, "Fused kernels and the warm-up"): about half the launches of a pass.
+    /// On CUDA, decoding and prompt passes through the fused kernels
+    /// (`DeviceState::set_fused`; docs/device.md, "Fused kernels and the warm-up"): about
+    /// half the launches of a pass, and a prompt shared by the branches run once.
     pub device_fused: bool,
 }
 
