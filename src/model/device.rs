@@ -8,9 +8,9 @@
 //! that always take the same tokens: the prompt runs once on CUDA (once per sequence
 //! elsewhere) and its keys and values go to every sequence's cache, and only the runtime
 //! procedure R differs between them. Only the last rows' logits of each sequence come back
-//! to the host (on CUDA into page-locked memory that each pass shape allocates once). The CPU path
-//! (`llama::Model`, our own quantized kernels) is not touched; on candle's CPU device this
-//! forward serves as a check of the GPU code without a GPU (tests/device.rs).
+//! to the host (on CUDA into page-locked memory that each pass shape allocates once). The
+//! CPU path (`llama::Model`, our own quantized kernels) is not touched; on candle's CPU
+//! device this forward serves as a check of the GPU code without a GPU (tests/device.rs).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -621,8 +621,8 @@ struct Replay {
     inputs: Tensor,
     /// The logits after the last rows: (B · tail) × vocab, f32.
     out: Tensor,
-    /// `out` on the host, page-locked: the copy runs at the bus's speed (about twice that
-    /// of pageable memory, which the driver stages) into memory allocated once.
+    /// `out` on the host, page-locked: the copy goes straight over the bus (pageable memory
+    /// the driver stages through a buffer of its own) into memory allocated once.
     #[cfg(feature = "cuda")]
     host: Option<PinnedHostSlice<f32>>,
     #[cfg(feature = "cuda")]
