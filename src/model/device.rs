@@ -679,9 +679,9 @@ impl Replay {
         })
     }
 
-    /// Brings the pass's logits to the host and waits for them: into `host` on CUDA
-    /// (true), else into `logits` (false).
-    fn read_out(&mut self, logits: &mut Vec<f32>) -> Result<bool, DeviceError> {
+    /// Copies the pass's logits into `host` and waits for them, where there is one (on
+    /// CUDA): whether it did.
+    fn read_host(&mut self) -> Result<bool, DeviceError> {
         #[cfg(feature = "cuda")]
         if let (Some(host), Device::Cuda(cd)) = (&mut self.host, self.out.device()) {
             use candle_core::cuda::WrapErr;
@@ -696,7 +696,6 @@ impl Replay {
             stream.synchronize().w()?;
             return Ok(true);
         }
-        *logits = self.out.flatten_all()?.to_vec1::<f32>()?;
         Ok(false)
     }
 }
@@ -727,7 +726,7 @@ impl DeviceState {
             .and_then(|k| self.passes.get(&k))
             .and_then(|r| r.host.as_ref())
         {
-            // The pass waited for its copy (`Replay::read_out`).
+            // The pass waited for its copy (`Replay::read_host`).
             return host.as_slice().unwrap_or_default();
         }
         &self.logits
@@ -1096,7 +1095,11 @@ impl DeviceState {
             .slice_set(&Tensor::from_slice(&rows[..2 * t], 2 * t, dev)?, 0, 0)
             .map_err(DeviceError::from)
             .and_then(|()| self.run(model, &mut r, reads, adapts))
-            .and_then(|()| r.read_out(&mut self.logits));
+            .and_then(|()| r.read_host());
+        let ran = match ran {
+            Ok(false) => self.read_logits(&r.out).map(|()| false),
+            ran => ran,
+        };
         self.passes.insert(key, r);
         if ran? {
             self.last = Some(key);
