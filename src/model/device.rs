@@ -14,6 +14,8 @@
 
 use std::collections::HashMap;
 use std::sync::Arc;
+#[cfg(feature = "cuda")]
+use std::sync::{PoisonError, RwLock};
 
 #[cfg(feature = "cuda")]
 use candle_core::cuda::cudarc::driver::PinnedHostSlice;
@@ -50,6 +52,47 @@ pub enum DeviceError {
     Use(String),
     #[error("CUDA graph: {0}")]
     Graph(String),
+}
+
+/// Graph captures (shared) against the CUDA calls that break another thread's capture
+/// (exclusive). A capture is invalidated when, meanwhile, any thread synchronizes the
+/// context or the device: cudarc does when it makes a context's first stream, cuBLAS when
+/// it creates or destroys a handle (every candle device has one), and so may allocating
+/// and freeing page-locked memory. Runtimes on several threads of one process (`nesypr
+/// eval --parallel N --device cuda`) opening and closing while others captured lost their
+/// graphs and crashed (docs/device.md, "Several runtimes: captures and their neighbours").
+#[cfg(feature = "cuda")]
+static CAPTURES: RwLock<()> = RwLock::new(());
+
+#[cfg(feature = "cuda")]
+thread_local! {
+    /// Whether this thread holds `CAPTURES` exclusively (so that `outside_captures` nests).
+    static ALONE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` while no thread of this process captures a CUDA graph (elsewhere simply runs
+/// it); calls nest. Device creation, page-locked buffers and a state's drop take it
+/// themselves; a caller that runs devices on several threads drops each device's last
+/// values (its model and prefixes) inside it, as `Runtime`'s drop does.
+pub fn outside_captures<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(feature = "cuda")]
+    if !ALONE.get() {
+        /// Clears `ALONE` however `f` ends.
+        struct Alone {
+            _held: std::sync::RwLockWriteGuard<'static, ()>,
+        }
+        impl Drop for Alone {
+            fn drop(&mut self) {
+                ALONE.set(false);
+            }
+        }
+        let _alone = Alone {
+            _held: CAPTURES.write().unwrap_or_else(PoisonError::into_inner),
+        };
+        ALONE.set(true);
+        return f();
+    }
+    f()
 }
 
 /// Rows of a decoding pass up to which it runs with fixed shapes and, on CUDA, as a
@@ -103,20 +146,23 @@ impl Backend {
             Backend::Cuda(_) if !candle_core::utils::cuda_is_available() => {
                 Err(DeviceError::NoCuda)
             }
-            Backend::Cuda(n) => {
-                let device = Device::new_cuda(n)?;
+            Backend::Cuda(n) => outside_captures(|| {
+                // A stream of its own that does not synchronize with the legacy default
+                // stream, which a per-thread stream does: another thread's use of that one
+                // cannot break this device's captures.
+                let device = Device::new_cuda_with_stream(n)?;
                 #[cfg(feature = "cuda")]
                 if let Device::Cuda(cd) = &device {
-                    // SAFETY: a device of ours launches on its thread's one stream (candle's
-                    // per-thread stream; nothing here makes another), so no buffer crosses
-                    // streams. cudarc would otherwise create and destroy two CUDA events
-                    // with every buffer (driver calls under the context's lock, for a sync
-                    // that one stream never needs), which runtimes on several threads of
-                    // one process contend for (docs/device.md, "Several runtimes").
+                    // SAFETY: a device of ours launches on its one stream (nothing here
+                    // makes another), so no buffer crosses streams. cudarc would otherwise
+                    // create and destroy two CUDA events with every buffer (driver calls
+                    // under the context's lock, for a sync that one stream never needs),
+                    // which runtimes on several threads of one process contend for
+                    // (docs/device.md, "Several runtimes").
                     unsafe { cd.disable_event_tracking() };
                 }
                 Ok(device)
-            }
+            }),
         }
     }
 }
@@ -503,8 +549,8 @@ impl DeviceModel {
         st.forward(self, tokens, false)?;
         Ok(Arc::new(DevicePrefix {
             tokens: tokens.to_vec(),
-            k: st.k,
-            v: st.v,
+            k: std::mem::take(&mut st.k),
+            v: std::mem::take(&mut st.v),
         }))
     }
 
@@ -647,8 +693,7 @@ struct Graph(candle_core::cuda::cudarc::driver::CudaGraph);
 
 // SAFETY: CUDA graph objects are not internally synchronized and ask only that no two
 // threads use one at once; a `Graph` is reached only through its state's `&mut self`.
-// Its stream is the per-thread default stream, so it runs on the thread that launches it,
-// as candle's own launches do.
+// It launches on its device's own stream, as candle's launches do.
 #[cfg(feature = "cuda")]
 unsafe impl Send for Graph {}
 
@@ -660,11 +705,11 @@ impl Replay {
                 use candle_core::cuda::WrapErr;
                 // SAFETY: the memory is unset until a pass's logits are copied into it,
                 // and it is read only after such a copy (`DeviceState::last`).
-                let pinned = unsafe {
+                let pinned = outside_captures(|| unsafe {
                     cd.cuda_stream()
                         .context()
                         .alloc_pinned_with_flags::<f32>(rows * vocab, 0)
-                };
+                });
                 Some(pinned.w()?)
             }
             _ => None,
@@ -697,6 +742,13 @@ impl Replay {
             return Ok(true);
         }
         Ok(false)
+    }
+}
+
+impl Drop for DeviceState {
+    /// The passes' page-locked buffers are freed while no other thread captures.
+    fn drop(&mut self) {
+        outside_captures(|| self.passes.clear());
     }
 }
 
@@ -1177,17 +1229,22 @@ impl DeviceState {
             return self.pass(model, r, reads, adapts);
         }
         let stream = cd.cuda_stream();
-        let captured = stream
-            .begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL)
-            .map_err(|e| graph_err(&e))
-            .and_then(|()| {
-                let ran = self.pass(model, r, reads, adapts);
-                let graph = stream.end_capture(sys::CUgraphInstantiate_flags(0));
-                ran?;
-                graph
-                    .map_err(|e| graph_err(&e))?
-                    .ok_or_else(|| graph_err(&"an empty capture"))
-            });
+        let captured = {
+            // (This thread may hold it alone already.)
+            let _capturing =
+                (!ALONE.get()).then(|| CAPTURES.read().unwrap_or_else(PoisonError::into_inner));
+            stream
+                .begin_capture(sys::CUstreamCaptureMode::CU_STREAM_CAPTURE_MODE_THREAD_LOCAL)
+                .map_err(|e| graph_err(&e))
+                .and_then(|()| {
+                    let ran = self.pass(model, r, reads, adapts);
+                    let graph = stream.end_capture(sys::CUgraphInstantiate_flags(0));
+                    ran?;
+                    graph
+                        .map_err(|e| graph_err(&e))?
+                        .ok_or_else(|| graph_err(&"an empty capture"))
+                })
+        };
         match captured {
             Ok(g) => {
                 g.launch().map_err(|e| graph_err(&e))?;
@@ -1687,6 +1744,8 @@ mod tests {
             st.forward(model, &plan[4..5], true).unwrap();
             out.push(st.logits().to_vec());
         }
+        // No capture failed (which would have turned the graphs off, with a warning).
+        assert_eq!(st.graphs, graphs);
         out
     }
 
@@ -1746,6 +1805,37 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Needs a GPU: devices on several threads of one process open, capture, run and
+    /// close while the others capture (what `nesypr eval --parallel N --device cuda`
+    /// does; it broke captures and crashed in session 16), every one keeping its graphs
+    /// and giving the logits of a device alone.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn devices_on_threads_keep_their_graphs_while_others_open_and_close() {
+        let (_dir, g) = tiny_file(9);
+        let cfg = tiny_cfg();
+        let memory = MemoryWeights::from_tensors(cfg.clone(), &live_weights(&cfg, 4)).unwrap();
+        let n = 2 * ATTN_CHUNK;
+        let run = || {
+            let gpu = Backend::Cuda(0).device().unwrap();
+            let dev = DeviceModel::load(&g, Some(&memory), &gpu, DType::BF16, n).unwrap();
+            let out = passes(&dev, true, true);
+            outside_captures(|| drop((dev, gpu)));
+            out
+        };
+        let alone = run();
+        std::thread::scope(|s| {
+            for _ in 0..8 {
+                s.spawn(|| {
+                    for _ in 0..3 {
+                        let e = max_diff(&run(), &alone);
+                        assert!(e < 1e-3, "{e} off the logits of a device alone");
+                    }
+                });
+            }
+        });
     }
 
     #[test]

@@ -27,7 +27,9 @@ use crate::decode::{
     Mode, Procedure, Rule,
 };
 use crate::memory::{AdapterHook, MemoryError, MemoryHook, MemoryWeights};
-use crate::model::device::{Backend, DeviceError, DeviceModel, DevicePrefix, DeviceState};
+use crate::model::device::{
+    Backend, DeviceError, DeviceModel, DevicePrefix, DeviceState, outside_captures,
+};
 use crate::model::generate::{Stop, prefill};
 use crate::model::gguf::{GgufError, GgufFile};
 use crate::model::kv_cache::{KvCache, Prefix};
@@ -328,6 +330,16 @@ struct Gpu {
     prefixes: Vec<Arc<DevicePrefix>>,
 }
 
+impl Drop for Runtime {
+    /// The device goes while no other runtime of the process captures a graph: its cuBLAS
+    /// handle synchronizes the device as it is destroyed (`device::outside_captures`).
+    fn drop(&mut self) {
+        if let Some(gpu) = self.gpu.take() {
+            outside_captures(|| drop(gpu));
+        }
+    }
+}
+
 /// The bundle's fingerprint as bytes (bank files are tied to it).
 fn fingerprint(bundle: &Bundle) -> Result<Fingerprint, RuntimeError> {
     let hex = &bundle.manifest.fingerprint;
@@ -498,25 +510,37 @@ impl Runtime {
             Backend::Cpu => None,
             b => {
                 let memory = (!opts.without_memory).then_some(weights.as_ref());
-                let model =
-                    DeviceModel::load(&gguf, memory, &b.device()?, opts.device_dtype, context)?;
-                let mut state = model.state(branches, context, opts.max_task_tokens)?;
-                state.set_without_book(opts.without_book);
-                state.set_graphs(opts.device_graphs && model.device().is_cuda());
-                state.set_fused(opts.device_fused);
-                let prefixes: Vec<_> = domains
-                    .iter()
-                    .map(|d| model.prefix(d.prefix.tokens(), branches))
-                    .collect::<Result<_, _>>()?;
-                // The passes' graphs are captured here, not in the first plan.
-                if let Some(p) = prefixes.first() {
-                    state.warm_up(&model, p, opts.draft() + 1)?;
+                let device = b.device()?;
+                let opened = (|| -> Result<Gpu, DeviceError> {
+                    let model =
+                        DeviceModel::load(&gguf, memory, &device, opts.device_dtype, context)?;
+                    let mut state = model.state(branches, context, opts.max_task_tokens)?;
+                    state.set_without_book(opts.without_book);
+                    state.set_graphs(opts.device_graphs && model.device().is_cuda());
+                    state.set_fused(opts.device_fused);
+                    let prefixes: Vec<_> = domains
+                        .iter()
+                        .map(|d| model.prefix(d.prefix.tokens(), branches))
+                        .collect::<Result<_, _>>()?;
+                    // The passes' graphs are captured here, not in the first plan.
+                    if let Some(p) = prefixes.first() {
+                        state.warm_up(&model, p, opts.draft() + 1)?;
+                    }
+                    Ok(Gpu {
+                        model,
+                        state,
+                        prefixes,
+                    })
+                })();
+                // On a failure `device` is the device's last value: it goes while no other
+                // runtime of the process captures, as in `Runtime`'s drop.
+                match opened {
+                    Ok(gpu) => Some(gpu),
+                    Err(e) => {
+                        outside_captures(|| drop(device));
+                        return Err(e.into());
+                    }
                 }
-                Some(Gpu {
-                    model,
-                    state,
-                    prefixes,
-                })
             }
         };
         Ok(Self {
