@@ -537,7 +537,9 @@ impl Runtime {
                 match opened {
                     Ok(gpu) => Some(gpu),
                     Err(e) => {
-                        outside_captures(|| drop(device));
+                        outside_captures(move || {
+                            let _last = device;
+                        });
                         return Err(e.into());
                     }
                 }
