@@ -25,6 +25,10 @@ pub struct Prefix {
     /// The positions after the parent's.
     k: Vec<f32>,
     v: Vec<f32>,
+    /// The same keys transposed, `[layer][kv_dim][positions]`, or empty: a long prefill
+    /// after a domain's prefix reads 16 positions of one key element as one vector
+    /// ([`KvCache::freeze_with_key_columns`]).
+    kt: Vec<f32>,
 }
 
 impl Prefix {
@@ -54,6 +58,23 @@ impl Prefix {
             .as_ref()
             .map_or((&[][..], &[][..]), |p| p.layer(layer)[1]);
         [parent, (&self.k[at..at + n], &self.v[at..at + n])]
+    }
+
+    /// [`Prefix::layer`]'s keys transposed, each with its stride (positions a column
+    /// holds); `(&[], 0)` where none were kept.
+    fn key_columns(&self, layer: usize) -> [(&[f32], usize); 2] {
+        let parent = self
+            .parent
+            .as_ref()
+            .map_or((&[][..], 0), |p| p.key_columns(layer)[1]);
+        let n = self.len() - self.parent_len();
+        let own = if self.kt.is_empty() {
+            (&[][..], 0)
+        } else {
+            let at = layer * self.kv_dim * n;
+            (&self.kt[at..at + self.kv_dim * n], n)
+        };
+        [parent, own]
     }
 }
 
@@ -147,6 +168,10 @@ impl KvCache {
     /// The keys and values computed so far, frozen into a prefix (with no parent) that
     /// other caches can share. Copies them once.
     pub fn freeze(&self) -> Arc<Prefix> {
+        Arc::new(self.frozen())
+    }
+
+    fn frozen(&self) -> Prefix {
         let tokens = self.tokens();
         let len = tokens.len();
         let mut k = Vec::with_capacity(self.layers * len * self.kv_dim);
@@ -157,14 +182,40 @@ impl KvCache {
                 v.extend_from_slice(vs);
             }
         }
-        Arc::new(Prefix {
+        Prefix {
             tokens,
             parent: None,
             kv_dim: self.kv_dim,
             stride: len,
             k,
             v,
-        })
+            kt: Vec::new(),
+        }
+    }
+
+    /// [`KvCache::freeze`], keeping the keys transposed too (as much memory again as the
+    /// keys): for a domain's prefix, after which every task's prompt is prefilled, so that
+    /// the CPU's grouped attention reads them without gathering (`model::llama`).
+    pub fn freeze_with_key_columns(&self) -> Arc<Prefix> {
+        let mut prefix = self.frozen();
+        let (n, kvd) = (prefix.len(), self.kv_dim);
+        if n == 0 {
+            return Arc::new(prefix);
+        }
+        let mut kt = vec![0.0; prefix.k.len()];
+        for (rows, cols) in prefix
+            .k
+            .chunks_exact(n * kvd)
+            .zip(kt.chunks_exact_mut(n * kvd))
+        {
+            for (j, row) in rows.chunks_exact(kvd).enumerate() {
+                for (c, &x) in row.iter().enumerate() {
+                    cols[c * n + j] = x;
+                }
+            }
+        }
+        prefix.kt = kt;
+        Arc::new(prefix)
     }
 
     /// The positions filled so far as a prefix for other caches, without copying keys and
@@ -184,6 +235,7 @@ impl KvCache {
             stride: self.capacity,
             k: std::mem::take(&mut self.k),
             v: std::mem::take(&mut self.v),
+            kt: Vec::new(),
         };
         self.tokens.clear();
         self.capacity = 0;
@@ -240,6 +292,17 @@ impl KvCache {
             left -= m;
             (&k[..m], &v[..m])
         })
+    }
+
+    /// The transposed keys of [`KvCache::segments`]' three parts, with their strides; `(&[],
+    /// 0)` for a part that kept none (the cache's own positions never do).
+    pub(crate) fn key_columns(&self, layer: usize) -> [(&[f32], usize); 3] {
+        let none: (&[f32], usize) = (&[], 0);
+        let [parent, prefix] = self
+            .prefix
+            .as_ref()
+            .map_or([none; 2], |p| p.key_columns(layer));
+        [parent, prefix, none]
     }
 
     pub(crate) fn kv_dim(&self) -> usize {
@@ -376,6 +439,37 @@ mod tests {
             rows(&prompt),
             rows(&KvCache::with_prefix(&cfg(), frozen, 0))
         );
+    }
+
+    /// A domain's prefix frozen with its key columns holds every key again, transposed;
+    /// a prompt shared after it, and the branches continuing that, read them as the parent.
+    #[test]
+    fn key_columns_are_the_prefix_keys_transposed() {
+        let mut d = KvCache::new(&cfg(), 5);
+        fill(&mut d, &[1, 2, 3]);
+        let domain = d.freeze_with_key_columns();
+        let mut prompt = KvCache::with_prefix(&cfg(), domain, 4);
+        fill(&mut prompt, &[4, 5]);
+        let check = |c: &KvCache, i: usize| {
+            for layer in 0..3 {
+                let keys = c.segments(layer, c.len())[i].0;
+                let cols = c.key_columns(layer);
+                let (kt, n) = cols[i];
+                assert_eq!((keys.len(), n), (3 * 4, 3));
+                for (j, row) in keys.chunks_exact(4).enumerate() {
+                    for (e, &x) in row.iter().enumerate() {
+                        assert_eq!(kt[e * n + j], x);
+                    }
+                }
+                for (o, col) in cols.iter().enumerate() {
+                    assert!(o == i || col.0.is_empty(), "part {o} kept no columns");
+                }
+            }
+        };
+        // The domain's part: the prompt's prefix, then the parent of the branch's prefix.
+        check(&prompt, 1);
+        check(&KvCache::with_prefix(&cfg(), prompt.share(), 2), 0);
+        assert_eq!(KvCache::new(&cfg(), 1).freeze_with_key_columns().len(), 0);
     }
 
     /// Truncating forgets own positions only, and what is written after them reads as if

@@ -624,6 +624,7 @@ impl Model {
         let group = c.heads / c.kv_heads;
         let kv = |seq: usize, len: usize, kv_head: usize| Kv {
             seg: caches[seq].segments(layer, len),
+            kt: caches[seq].key_columns(layer),
             at: kv_head * hd,
             kv_dim: c.kv_dim(),
             scale: 1.0 / (hd as f32).sqrt(),
@@ -697,6 +698,9 @@ const MAX_QUERIES: usize = 16;
 /// prefix's parent, the prefix, the cache's own positions).
 struct Kv<'a> {
     seg: [(&'a [f32], &'a [f32]); 3],
+    /// The segments' keys transposed, with their strides, where kept (`(&[], 0)` if not):
+    /// element c of position j of segment i at `kt[i].0[c · kt[i].1 + j]`.
+    kt: [(&'a [f32], usize); 3],
     /// Offset of the KV head in a cache row.
     at: usize,
     kv_dim: usize,
@@ -709,18 +713,18 @@ impl Kv<'_> {
         self.seg.iter().map(|s| s.0.len()).sum::<usize>() / self.kv_dim
     }
 
-    /// The keys of the segment holding position `p`, and the positions it spans.
+    /// The segment holding position `p` (its index), and the positions it spans.
     #[cfg(target_arch = "x86_64")]
-    fn segment_of(&self, p: usize) -> (&[f32], usize, usize) {
+    fn segment_of(&self, p: usize) -> (usize, usize, usize) {
         let mut start = 0;
-        for (k, _) in self.seg {
+        for (i, (k, _)) in self.seg.iter().enumerate() {
             let end = start + k.len() / self.kv_dim;
             if p < end {
-                return (k, start, end);
+                return (i, start, end);
             }
             start = end;
         }
-        (self.seg[2].0, start, start)
+        (2, start, start)
     }
 
     /// The key and value of this KV head (`hd` wide) at position `p`.
@@ -849,7 +853,8 @@ impl ChunkScores for ByQuery {
     }
 }
 
-/// The chunk's keys transposed once (`kt[d][p - c0]`, by AVX-512 gathers), then 16
+/// The chunk's keys transposed once (`kt[d][p - c0]`: copied from a segment that kept
+/// them transposed, else by AVX-512 gathers), then 16
 /// positions per register for each query: lane p accumulates dimension 8c + j into the
 /// accumulator of j, c in order, and the 8 accumulators are added in order, which are
 /// [`dot`]'s products, lanes and order of additions (its sum of the lanes starts from
@@ -869,8 +874,18 @@ impl<const HD: usize> ChunkScores for Transposed<HD> {
         let kt = &mut self.kt;
         let mut p = c0;
         while p < c1 {
-            let (seg, start, end) = kv.segment_of(p);
-            if p + LANES <= c1.min(end) {
+            let (i, start, end) = kv.segment_of(p);
+            let (cols, stride) = kv.kt[i];
+            if p + LANES <= c1.min(end) && !cols.is_empty() {
+                // The segment kept its keys transposed: 16 positions of a key element
+                // lie side by side.
+                for (d, col) in kt.iter_mut().enumerate() {
+                    let at = (kv.at + d) * stride + p - start;
+                    col[p - c0..p - c0 + LANES].copy_from_slice(&cols[at..at + LANES]);
+                }
+                p += LANES;
+            } else if p + LANES <= c1.min(end) {
+                let seg = kv.seg[i].0;
                 let at = (p - start) * kv.kv_dim + kv.at;
                 // Row p + 15 lies in the segment, so every gathered element does.
                 let rows = &seg[at..at + (LANES - 1) * kv.kv_dim + HD];
@@ -947,7 +962,6 @@ fn attend_heads<const HD: usize, const NQ: usize>(
     let hd = if HD == 0 { first.q.len() } else { HD };
     let n = queries.iter().map(|q| q.n).max().unwrap_or(0);
     assert!(n <= kv.len());
-    let row = |p: usize| kv.row(p, hd);
     let mut st = [Online {
         acc: [0.0; MAX_HEAD_DIM],
         scores: [0.0; SCORE_CHUNK],
@@ -961,7 +975,7 @@ fn attend_heads<const HD: usize, const NQ: usize>(
         for (q, o) in queries.iter().zip(st.iter_mut()) {
             let len = q.n.saturating_sub(c0).min(SCORE_CHUNK);
             let sc = &mut o.scores[..len];
-            let cmax = sc.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let cmax = chunk_max(sc);
             if cmax > o.max {
                 let shrink = exp(o.max - cmax);
                 o.sum *= shrink;
@@ -970,27 +984,83 @@ fn attend_heads<const HD: usize, const NQ: usize>(
             }
             let max = o.max;
             sc.iter_mut().for_each(|v| *v = exp(*v - max));
-            o.sum = sc.iter().fold(o.sum, |s, &w| s + w);
+            // Past the query's last position a weight of +0 leaves its sum as it is (the
+            // sum is never −0), so the loop below needs no bound per query.
+            o.scores[len..].fill(0.0);
         }
-        // Query by query, so that its accumulator stays in registers (the chunk's values
-        // stay in L1 for the next query).
-        for (q, o) in queries.iter().zip(st.iter_mut()) {
-            let mut acc = [0f32; MAX_HEAD_DIM];
-            let acc = &mut acc[..hd];
-            acc.copy_from_slice(&o.acc[..hd]);
-            for p in c0..c1.min(q.n) {
-                let w = o.scores[p - c0];
-                for (a, &x) in acc.iter_mut().zip(row(p).1) {
-                    *a += w * x;
-                }
+        // Each query's weights are summed in position order, as one fold would; the
+        // queries take turns, so that their additions overlap instead of waiting on one
+        // another.
+        for p in 0..c1 - c0 {
+            for o in st.iter_mut() {
+                o.sum += o.scores[p];
             }
-            o.acc[..hd].copy_from_slice(acc);
+        }
+        // Two queries at a time, so that their accumulators stay in registers and their
+        // additions overlap (the chunk's values stay in L1 for the next pair); each query
+        // adds its positions in order, as alone.
+        for (qs, os) in queries.chunks(2).zip(st.chunks_mut(2)) {
+            match os {
+                [o0, o1] => {
+                    let end = |q: &Query| c1.min(q.n).max(c0);
+                    let (e0, e1) = (end(&qs[0]), end(&qs[1]));
+                    let both = e0.min(e1);
+                    let (mut a0, mut a1) = ([0f32; MAX_HEAD_DIM], [0f32; MAX_HEAD_DIM]);
+                    let (a0, a1) = (&mut a0[..hd], &mut a1[..hd]);
+                    a0.copy_from_slice(&o0.acc[..hd]);
+                    a1.copy_from_slice(&o1.acc[..hd]);
+                    let (w0, w1) = (&o0.scores, &o1.scores);
+                    add_values(kv, c0, c0..both, [w0, w1], [&mut *a0, &mut *a1]);
+                    add_values(kv, c0, both..e0, [w0], [&mut *a0]);
+                    add_values(kv, c0, both..e1, [w1], [&mut *a1]);
+                    o0.acc[..hd].copy_from_slice(a0);
+                    o1.acc[..hd].copy_from_slice(a1);
+                }
+                [o] => {
+                    let mut acc = [0f32; MAX_HEAD_DIM];
+                    let acc = &mut acc[..hd];
+                    acc.copy_from_slice(&o.acc[..hd]);
+                    add_values(kv, c0, c0..c1.min(qs[0].n).max(c0), [&o.scores], [acc]);
+                    o.acc[..hd].copy_from_slice(acc);
+                }
+                _ => {}
+            }
         }
     }
     for (out, o) in out.chunks_exact_mut(hd).zip(st.iter()) {
         for (y, &a) in out.iter_mut().zip(&o.acc[..hd]) {
             *y = a / o.sum;
         }
+    }
+}
+
+/// `acc[i] += w[i][p − c0] · v_p` for the positions `p` of `at`, for `K` queries at once,
+/// the cache's rows one segment at a time; every `acc[i]` is the head's width.
+#[inline(always)]
+fn add_values<const K: usize>(
+    kv: &Kv,
+    c0: usize,
+    at: std::ops::Range<usize>,
+    w: [&[f32; SCORE_CHUNK]; K],
+    mut acc: [&mut [f32]; K],
+) {
+    let mut start = 0;
+    for (_, v) in kv.seg {
+        let end = start + v.len() / kv.kv_dim;
+        let (a, b) = (at.start.max(start), at.end.min(end));
+        if a < b {
+            let rows = &v[(a - start) * kv.kv_dim..(b - start) * kv.kv_dim];
+            for (j, row) in rows.chunks_exact(kv.kv_dim).enumerate() {
+                let x = &row[kv.at..kv.at + acc[0].len()];
+                for (acc, w) in acc.iter_mut().zip(w) {
+                    let wj = w[a - c0 + j];
+                    for (a, &x) in acc.iter_mut().zip(x) {
+                        *a += wj * x;
+                    }
+                }
+            }
+        }
+        start = end;
     }
 }
 
@@ -1002,6 +1072,21 @@ struct Online {
     scores: [f32; SCORE_CHUNK],
     max: f32,
     sum: f32,
+}
+
+/// The largest of `v` (−∞ if empty), NaNs passed over as by `f32::max`, in 16 lanes that
+/// vectorize. Any order gives the same maximum; where +0 and −0 tie, either one gives the
+/// same weights `exp(x − max)` and the same rescale.
+#[inline(always)]
+fn chunk_max(v: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; 16];
+    for c in v.chunks(16) {
+        for (m, &x) in m.iter_mut().zip(c) {
+            *m = if x > *m { x } else { *m };
+        }
+    }
+    m.iter()
+        .fold(f32::NEG_INFINITY, |a, &x| if x > a { x } else { a })
 }
 
 /// e^x (softmax weights, SiLU) within 3 ulp, in plain arithmetic that vectorizes:
@@ -1197,13 +1282,29 @@ mod tests {
             // The prefix as a parent and a prefix continuing it (a shared task prompt).
             let cut = plen / 3 * kvd;
             let qs: Vec<f32> = (0..MAX_QUERIES * hd).map(|_| rng.f32() * 3.0).collect();
-            for at in [0, 64, 128] {
+            // The prefix's keys transposed, as a domain's prefix keeps them.
+            let columns = |k: &[f32]| -> Vec<f32> {
+                let n = k.len() / kvd;
+                (0..kvd * n).map(|i| k[(i % n) * kvd + i / n]).collect()
+            };
+            let (pt, qt) = (columns(&pk[..cut]), columns(&pk[cut..]));
+            let kept = [
+                (&pt[..], cut / kvd),
+                (&qt[..], plen - cut / kvd),
+                (&[][..], 0),
+            ];
+            let none: [(&[f32], usize); 3] = [(&[], 0); 3];
+            for (at, kt) in [0, 64, 128]
+                .into_iter()
+                .flat_map(|at| [(at, none), (at, kept)])
+            {
                 let kv = Kv {
                     seg: [
                         (&pk[..cut], &pv[..cut]),
                         (&pk[cut..], &pv[cut..]),
                         (&ok, &ov),
                     ],
+                    kt,
                     at,
                     kv_dim: kvd,
                     scale: 0.125,

@@ -230,7 +230,7 @@ pub fn prepare_domain(
         file: file.into(),
         domain,
         prefix_tokens,
-        prefix: cache.freeze(),
+        prefix: cache.freeze_with_key_columns(),
     })
 }
 
