@@ -713,18 +713,27 @@ impl Kv<'_> {
         self.seg.iter().map(|s| s.0.len()).sum::<usize>() / self.kv_dim
     }
 
+    /// The positions each segment spans, `start..end`, in order.
+    #[inline(always)]
+    fn spans(&self) -> [std::ops::Range<usize>; 3] {
+        let mut start = 0;
+        self.seg.map(|(k, _)| {
+            let s = start;
+            start += k.len() / self.kv_dim;
+            s..start
+        })
+    }
+
     /// The segment holding position `p` (its index), and the positions it spans.
     #[cfg(target_arch = "x86_64")]
     fn segment_of(&self, p: usize) -> (usize, usize, usize) {
-        let mut start = 0;
-        for (i, (k, _)) in self.seg.iter().enumerate() {
-            let end = start + k.len() / self.kv_dim;
-            if p < end {
-                return (i, start, end);
-            }
-            start = end;
-        }
-        (2, start, start)
+        let spans = self.spans();
+        let end = spans[2].end;
+        spans
+            .into_iter()
+            .enumerate()
+            .find(|(_, s)| p < s.end)
+            .map_or((2, end, end), |(i, s)| (i, s.start, s.end))
     }
 
     /// The key and value of this KV head (`hd` wide) at position `p`.
@@ -1044,12 +1053,10 @@ fn add_values<const K: usize>(
     w: [&[f32; SCORE_CHUNK]; K],
     mut acc: [&mut [f32]; K],
 ) {
-    let mut start = 0;
-    for (_, v) in kv.seg {
-        let end = start + v.len() / kv.kv_dim;
-        let (a, b) = (at.start.max(start), at.end.min(end));
+    for ((_, v), span) in kv.seg.iter().zip(kv.spans()) {
+        let (a, b) = (at.start.max(span.start), at.end.min(span.end));
         if a < b {
-            let rows = &v[(a - start) * kv.kv_dim..(b - start) * kv.kv_dim];
+            let rows = &v[(a - span.start) * kv.kv_dim..(b - span.start) * kv.kv_dim];
             for (j, row) in rows.chunks_exact(kv.kv_dim).enumerate() {
                 let x = &row[kv.at..kv.at + acc[0].len()];
                 for (acc, w) in acc.iter_mut().zip(w) {
@@ -1060,7 +1067,6 @@ fn add_values<const K: usize>(
                 }
             }
         }
-        start = end;
     }
 }
 
